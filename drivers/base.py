@@ -1,0 +1,189 @@
+"""Driver interfaces: what a state may use to move the robot and read sensors.
+
+States see only these protocols, so one plugin runs on the sim and on hardware. Units are
+millimetres, newtons and seconds; poses are 4x4 matrices named ``T_to_from_from``. Every
+blocking call checks the cancel scope of the running state and raises
+:class:`liverfsm.cancel.Cancelled` once it is cancelled, and every motion reports each
+control tick to the run's :class:`liverfsm.watchdog.Watchdogs`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from liverfsm.clock import Clock
+
+
+@dataclass(slots=True)
+class RobotTick:
+    """What the robot hands the watchdogs on each control tick (kept cheap: 500 Hz)."""
+
+    t_s: float
+    tcp_mm: np.ndarray  # (3,) probe tip in the base frame
+    force_n: np.ndarray  # (3,) contact force on the probe, base frame, zeroed reading
+    speed_mm_s: float
+    in_contact: bool
+
+
+@dataclass(slots=True)
+class ProbeTick:
+    """What the probe hands the watchdogs per delivered frame (stall and dropout monitors)."""
+
+    t_s: float
+    frame_t_s: float  # capture time of the newest frame
+    mean_intensity: float
+
+
+@dataclass(slots=True)
+class UsFrame:
+    """One B-mode frame: rows are depth (row 0 at the transducer), columns are lateral.
+
+    Column ``cols/2`` lies under the transducer centre; the image plane is the probe's
+    y-z plane. ``T_base_from_probe`` is the probe pose when the frame was captured.
+    """
+
+    image: np.ndarray  # (rows, cols) uint8
+    spacing_mm: tuple[float, float]  # (row, col)
+    t_s: float
+    T_base_from_probe: np.ndarray  # 4x4
+    force_n: float = 0.0
+
+
+@dataclass(slots=True)
+class CameraIntrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+
+@dataclass(slots=True)
+class RgbdFrame:
+    """Colour and depth aligned to colour, in the camera's optical frame (z forward)."""
+
+    rgb: np.ndarray  # (h, w, 3) uint8, RGB order
+    depth_mm: np.ndarray  # (h, w) float32, 0 where invalid
+    intrinsics: CameraIntrinsics
+    t_s: float
+    T_base_from_camera: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+
+class ForceHold(BaseModel):
+    """Hold the contact force in a band while moving (admittance along the tool axis)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    target_n: float = Field(20.0, gt=0, description="contact force to hold")
+    tolerance_n: float = Field(1.0, gt=0, description="band half-width before correcting")
+    gain_mm_per_n: float = Field(0.2, gt=0, description="admittance: depth change per newton of error, per tick")
+    max_correction_mm: float = Field(15.0, gt=0, description="largest depth change from the commanded path")
+
+
+class SafetyStatus(BaseModel):
+    normal: bool = True
+    protective_stop: bool = False
+    emergency_stop: bool = False
+    detail: str = ""
+
+
+class Robot(Protocol):
+    """A TCP-level arm whose TCP is the probe tip (tool offset from the calibration)."""
+
+    clock: Clock
+
+    def tcp_pose(self) -> np.ndarray:
+        """T_base_from_tcp (4x4, mm) as measured now."""
+
+    def move_linear(
+        self,
+        T_base_from_tcp: np.ndarray,
+        speed_mm_s: float,
+        accel_mm_s2: float,
+        hold_force: ForceHold | None = None,
+    ) -> None:
+        """Linear move in the base frame; blocks until reached, stopped or cancelled."""
+
+    def move_until_contact(
+        self, direction: np.ndarray, speed_mm_s: float, force_threshold_n: float, max_travel_mm: float
+    ) -> bool:
+        """Move along ``direction`` until the contact force exceeds the threshold; False if none."""
+
+    def contact_force_n(self) -> np.ndarray:
+        """(3,) force on the probe in the base frame, after zeroing (N)."""
+
+    def zero_force_sensor(self) -> None:
+        """Take the current reading as the offset (do it off the body)."""
+
+    def stop(self) -> None:
+        """Decelerate and hold position now."""
+
+    def safety_status(self) -> SafetyStatus: ...
+
+    def unlock_protective_stop(self) -> bool: ...
+
+
+class Camera(Protocol):
+    """An RGB-D camera on the end-effector."""
+
+    def capture(self) -> RgbdFrame:
+        """Colour and aligned depth; T_base_from_camera filled in where the driver knows it."""
+
+
+class Probe(Protocol):
+    """The ultrasound probe's frame source."""
+
+    def frame(self, newer_than_s: float | None = None) -> UsFrame:
+        """The newest frame captured after ``newer_than_s`` (mission clock), waiting if needed."""
+
+
+class Calibration(BaseModel):
+    """Tool offsets and image geometry; the hardware reads it from a file, the sim perturbs truth."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    T_flange_from_probe: list[list[float]] = Field(
+        default_factory=lambda: np.array(
+            [[1, 0, 0, 1.1], [0, 1, 0, 0.3], [0, 0, 1, 164.9], [0, 0, 0, 1]], dtype=float
+        ).tolist(),
+        description="probe tip in the flange frame (mm)",
+    )
+    T_flange_from_camera: list[list[float]] = Field(
+        default_factory=lambda: np.array(
+            [[1, 0, 0, 1.1], [0, 1, 0, -65.8], [0, 0, 1, 53.6], [0, 0, 0, 1]], dtype=float
+        ).tolist(),
+        description="camera optical frame in the flange frame (mm)",
+    )
+    us_spacing_mm: tuple[float, float] = Field((0.3, 0.3), description="US pixel spacing (row, col)")
+    us_crop: tuple[int, int, int, int] | None = Field(None, description="x, y, w, h crop of the probe's video")
+
+    def T_tcp_from_camera(self) -> np.ndarray:
+        """Camera pose relative to the probe tip (the robot's TCP)."""
+        return np.linalg.inv(np.asarray(self.T_flange_from_probe)) @ np.asarray(self.T_flange_from_camera)
+
+
+@dataclass
+class Rig:
+    """Everything a liver state may touch: the drivers, the clock and the calibration.
+
+    ``truth`` is the sim's oracle (None on hardware): only the evaluation and the summary's
+    error fields may read it, never a state's decisions.
+    """
+
+    robot: Robot
+    camera: Camera
+    probe: Probe
+    clock: Clock
+    calibration: Calibration
+    truth: object | None = None
+
+    def close(self) -> None:
+        for part in (self.probe, self.camera, self.robot):
+            close = getattr(part, "close", None)
+            if close is not None:
+                close()

@@ -1,0 +1,55 @@
+"""Mission clocks: wall time on hardware, a virtual clock on the sim.
+
+Recordings, timeouts and the reported procedure durations use the mission clock, so a sim
+run that is much faster than real time still reports what a patient would wait.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Protocol
+
+
+class Clock(Protocol):
+    def now(self) -> float:
+        """Seconds since the clock's start."""
+
+    def sleep(self, seconds: float) -> None:
+        """Let ``seconds`` of mission time pass."""
+
+
+class WallClock:
+    """Monotonic wall time, for hardware."""
+
+    def __init__(self) -> None:
+        self._t0 = time.monotonic()
+
+    def now(self) -> float:
+        return time.monotonic() - self._t0
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
+class VirtualClock:
+    """Time that advances only when the simulator says so (thread-safe)."""
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._t = float(start_s)
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        with self._lock:
+            return self._t
+
+    def advance(self, seconds: float) -> None:
+        if seconds < 0:
+            raise ValueError("a clock cannot run backwards")
+        with self._lock:
+            self._t += seconds
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self.advance(seconds)
