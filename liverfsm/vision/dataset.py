@@ -1,0 +1,302 @@
+"""Training data for the HV segmentation networks, collected the way the paper did it.
+
+The paper's robot took an axial frame at every node of a uniform 50 x 50 grid on the
+phantom's surface and the authors annotated each frame by hand. Here the digital twin's
+label images are the annotation: the full-vessel mask is every hepatic-vein pixel (IVC, RHV,
+MHV, LHV) and the branching-point mask keeps those whose phantom position lies within a
+radius of the first confluence (the "bunny ear" around the MHV where it joins the IVC).
+Frames are stored as compressed shards under an ignored directory with a manifest whose hash
+the trained weights record, so a weights file names the data it came from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from liverfsm.geometry import probe_down_pose, rot_z
+
+MANIFEST_NAME = "manifest.json"
+HV_LABELS: tuple[int, ...] = (1, 2, 3, 4)  # IVC, RHV, MHV, LHV (drivers.sim.phantom.HVLabel)
+PORTAL_LABEL = 5
+
+
+class Placement(BaseModel):
+    """Where the sweep grid lies on the phantom: an offset of its centre and a yaw of the probe."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    dx_mm: float = 0.0
+    dy_mm: float = 0.0
+    yaw_rad: float = 0.0
+
+
+class CollectParams(BaseModel):
+    """Everything that decides a dataset's content; stored in the manifest."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    seeds: list[int]
+    profiles: list[str] = ["bench"]
+    grid: tuple[int, int] = Field((50, 50), description="nodes along phantom x (inf-sup) and y (left-right)")
+    spacing_mm: tuple[float, float] = Field((2.0, 2.0), description="node spacing along x and y")
+    placements: list[Placement] = [Placement()]
+    force_range_n: tuple[float, float] = Field((10.0, 30.0), description="contact force drawn per frame")
+    hv_labels: tuple[int, ...] = HV_LABELS
+    branch_labels: tuple[int, ...] = HV_LABELS
+    branch_radius_mm: float = Field(25.0, description="branching-point mask: HV pixels this close to the confluence")
+    keep_empty_fraction: float = Field(1.0, ge=0.0, le=1.0, description="share of frames without HV kept")
+    rng_seed: int = 0
+
+
+class Shard(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    file: str
+    seed: int
+    profile: str
+    placement: int
+    n_frames: int
+    n_full_positive: int = Field(description="frames with at least one full-vessel pixel")
+    n_branch_positive: int
+    sha256: str
+
+
+class Manifest(BaseModel):
+    """The dataset's table of contents (``manifest.json``); ``hash`` identifies its content."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    version: int = 1
+    params: CollectParams
+    frame_rows: int
+    frame_cols: int
+    pixel_spacing_mm: tuple[float, float]
+    shards: list[Shard]
+    n_frames: int
+    seconds: float
+    hash: str
+
+    @staticmethod
+    def content_hash(params: CollectParams, shards: list[Shard]) -> str:
+        h = hashlib.sha256(params.model_dump_json().encode())
+        for s in shards:
+            h.update(s.sha256.encode())
+        return h.hexdigest()[:16]
+
+
+class Frames(BaseModel):
+    """Frames loaded for training, already at the network's input size."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    images: np.ndarray  # (n, rows, cols) uint8
+    full: np.ndarray  # (n, rows, cols) bool
+    branch: np.ndarray  # (n, rows, cols) bool
+    portal: np.ndarray  # (n, rows, cols) bool
+    seeds: np.ndarray  # (n,) int
+
+
+def grid_positions_xy(center_xy: np.ndarray, grid: tuple[int, int], spacing_mm: tuple[float, float], yaw_rad: float) -> np.ndarray:
+    """(n, 2) node positions in the phantom frame; the grid turns with the placement's yaw."""
+    gx = (np.arange(grid[0]) - (grid[0] - 1) / 2.0) * spacing_mm[0]
+    gy = (np.arange(grid[1]) - (grid[1] - 1) / 2.0) * spacing_mm[1]
+    xx, yy = np.meshgrid(gx, gy, indexing="ij")
+    local = np.stack([xx.ravel(), yy.ravel()], axis=1)
+    R = rot_z(yaw_rad)[:2, :2]
+    return center_xy[None, :] + local @ R.T
+
+
+def probe_pose_on_surface(phantom: object, x: float, y: float, yaw_rad: float) -> np.ndarray:
+    """T_phantom_from_probe for a probe standing on the surface at (x, y), pointing down."""
+    z = float(phantom.surface_z_mm(x, y))  # type: ignore[attr-defined]
+    return probe_down_pose(np.array([x, y, z]), yaw_rad=yaw_rad)
+
+
+def branch_mask(labels: np.ndarray, points_mm: np.ndarray, confluence_mm: np.ndarray, branch_labels: tuple[int, ...], radius_mm: float) -> np.ndarray:
+    """Hepatic-vein pixels whose phantom position lies within ``radius_mm`` of the confluence."""
+    hv = np.isin(labels, branch_labels)
+    if not hv.any():
+        return hv
+    d2 = np.sum((points_mm - np.asarray(confluence_mm)[None, None, :]) ** 2, axis=-1)
+    return hv & (d2 <= radius_mm**2)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _progress(done: int, total: int, t0: float, what: str) -> None:
+    if total <= 0:
+        return
+    step = max(1, total // 20)
+    if done % step == 0 or done == total:
+        rate = done / max(time.perf_counter() - t0, 1e-9)
+        sys.stderr.write(f"\r{what}: {done}/{total} frames ({rate:.0f}/s)")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def collect_dataset(
+    out_dir: str | Path,
+    seeds: list[int],
+    profiles: list[str] | None = None,
+    grid: tuple[int, int] = (50, 50),
+    spacing_mm: tuple[float, float] = (2.0, 2.0),
+    placements: list[Placement] | None = None,
+    force_range_n: tuple[float, float] = (10.0, 30.0),
+    branch_radius_mm: float = 25.0,
+    keep_empty_fraction: float = 1.0,
+    rng_seed: int = 0,
+    progress: bool = True,
+) -> Manifest:
+    """Sweep the probe over a grid centred above the confluence on each phantom; store frames + labels.
+
+    One shard per (seed, profile, placement). The force at each node is drawn uniformly from
+    ``force_range_n`` (deterministic from ``rng_seed``), so the models see the compression range.
+    """
+    from liverfsm.drivers.sim.phantom import make_phantom
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+
+    params = CollectParams(
+        seeds=list(seeds),
+        profiles=list(profiles or ["bench"]),
+        grid=grid,
+        spacing_mm=spacing_mm,
+        placements=list(placements or [Placement()]),
+        force_range_n=force_range_n,
+        branch_radius_mm=branch_radius_mm,
+        keep_empty_fraction=keep_empty_fraction,
+        rng_seed=rng_seed,
+    )
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    shards: list[Shard] = []
+    frame_shape: tuple[int, int] | None = None
+    spacing: tuple[float, float] = (0.5, 0.5)
+    for seed in params.seeds:
+        phantom = make_phantom(seed)
+        confluence = np.asarray(phantom.confluence_mm, dtype=float)
+        for profile in params.profiles:
+            us_params = ultrasound_params_for(profile)
+            for k, placement in enumerate(params.placements):
+                sim = UltrasoundSim(phantom, us_params, seed=seed * 1000 + k)
+                rng = np.random.default_rng([params.rng_seed, seed, k, sum(map(ord, profile))])
+                center = confluence[:2] + np.array([placement.dx_mm, placement.dy_mm])
+                xy = grid_positions_xy(center, params.grid, params.spacing_mm, placement.yaw_rad)
+                images, labels, branches, forces, poses = [], [], [], [], []
+                t0 = time.perf_counter()
+                for i, (x, y) in enumerate(xy):
+                    force = float(rng.uniform(*params.force_range_n))
+                    T = probe_pose_on_surface(phantom, float(x), float(y), placement.yaw_rad)
+                    image, label = sim.render(T, force, with_labels=True)
+                    has_hv = bool(np.isin(label, params.hv_labels).any())
+                    keep = has_hv or rng.random() < params.keep_empty_fraction
+                    if keep:
+                        if has_hv:
+                            pts = sim.pixel_points_phantom_mm(T, force)
+                            br = branch_mask(label, pts, confluence, params.branch_labels, params.branch_radius_mm)
+                        else:
+                            br = np.zeros(label.shape, dtype=bool)
+                        images.append(image)
+                        labels.append(label)
+                        branches.append(br)
+                        forces.append(force)
+                        poses.append(T)
+                    if progress:
+                        _progress(i + 1, len(xy), t0, f"seed {seed} {profile} placement {k}")
+                frame_shape = images[0].shape if images else frame_shape
+                name = f"seed{seed}_{profile}_p{k}.npz"
+                path = out / name
+                lab = np.stack(labels) if labels else np.zeros((0, 1, 1), np.uint8)
+                brs = np.stack(branches) if branches else np.zeros((0, 1, 1), bool)
+                np.savez_compressed(
+                    path,
+                    images=np.stack(images) if images else np.zeros((0, 1, 1), np.uint8),
+                    labels=lab,
+                    branch=brs,
+                    forces_n=np.asarray(forces),
+                    T_phantom_from_probe=np.asarray(poses),
+                )
+                shards.append(
+                    Shard(
+                        file=name,
+                        seed=seed,
+                        profile=profile,
+                        placement=k,
+                        n_frames=len(images),
+                        n_full_positive=int(np.isin(lab, params.hv_labels).any(axis=(1, 2)).sum()),
+                        n_branch_positive=int(brs.any(axis=(1, 2)).sum()),
+                        sha256=_sha256(path),
+                    )
+                )
+                spacing = tuple(float(s) for s in getattr(us_params, "pixel_spacing_mm", (0.5, 0.5)))  # type: ignore[assignment]
+    if frame_shape is None:
+        raise ValueError("the sweep kept no frames")
+    manifest = Manifest(
+        params=params,
+        frame_rows=int(frame_shape[0]),
+        frame_cols=int(frame_shape[1]),
+        pixel_spacing_mm=spacing,
+        shards=shards,
+        n_frames=sum(s.n_frames for s in shards),
+        seconds=round(time.perf_counter() - t_start, 2),
+        hash=Manifest.content_hash(params, shards),
+    )
+    (out / MANIFEST_NAME).write_text(manifest.model_dump_json(indent=2))
+    return manifest
+
+
+def read_manifest(dataset_dir: str | Path) -> Manifest:
+    return Manifest.model_validate_json((Path(dataset_dir) / MANIFEST_NAME).read_text())
+
+
+def resize_mask(mask: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """Area-resample a boolean mask: a target pixel is foreground when most of it is."""
+    if mask.shape == (rows, cols):
+        return mask.astype(bool)
+    return cv2.resize(mask.astype(np.float32), (cols, rows), interpolation=cv2.INTER_AREA) >= 0.5
+
+
+def resize_image(image: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    if image.shape == (rows, cols):
+        return image
+    return cv2.resize(image, (cols, rows), interpolation=cv2.INTER_AREA)
+
+
+def load_frames(dataset_dir: str | Path, rows: int, cols: int, seeds: list[int] | None = None, hv_labels: tuple[int, ...] = HV_LABELS) -> Frames:
+    """Every frame of the chosen seeds, resized to the network's input size."""
+    manifest = read_manifest(dataset_dir)
+    imgs, fulls, brs, portals, sds = [], [], [], [], []
+    for shard in manifest.shards:
+        if seeds is not None and shard.seed not in seeds or shard.n_frames == 0:
+            continue
+        with np.load(Path(dataset_dir) / shard.file) as z:
+            for image, label, br in zip(z["images"], z["labels"], z["branch"]):
+                imgs.append(resize_image(image, rows, cols))
+                fulls.append(resize_mask(np.isin(label, hv_labels), rows, cols))
+                brs.append(resize_mask(br, rows, cols))
+                portals.append(resize_mask(label == PORTAL_LABEL, rows, cols))
+                sds.append(shard.seed)
+    if not imgs:
+        raise ValueError(f"no frames for seeds {seeds} in {dataset_dir}")
+    return Frames(
+        images=np.stack(imgs),
+        full=np.stack(fulls),
+        branch=np.stack(brs),
+        portal=np.stack(portals),
+        seeds=np.asarray(sds),
+    )
+

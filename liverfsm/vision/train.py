@@ -1,0 +1,249 @@
+"""Training of the two HV U-Nets (full-vessel and branching-point) on a collected dataset.
+
+The paper trained the classic U-Net for 1000 epochs with cross entropy and Adam, with flips,
+rotations and additive Gaussian noise. On a shared 2-core CPU the budget is minutes, so the
+network is small, the frames are downsampled once at load, augmentation runs on the small
+frames, and training stops early when the validation Dice stops improving. Validation uses
+whole phantoms (seeds) held out of the training set, so the reported figures are not of
+frames the network has seen neighbours of.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import BaseModel, ConfigDict, Field
+
+from liverfsm.vision.dataset import Frames, load_frames, read_manifest
+from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
+from liverfsm.vision.segment import EpochRecord, SegmenterMeta
+from liverfsm.vision.unet import UNet, UNetConfig, count_parameters
+
+ModelName = Literal["full", "branch"]
+
+
+class AugmentParams(BaseModel):
+    """Per-sample augmentation ranges (the paper's flips, rotation, noise; plus gain, contrast, speckle)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    flip_lr_p: float = Field(0.5, description="left-right flip; up-down is not physical for B-mode (depth)")
+    rotation_deg: float = 12.0
+    noise_sigma: tuple[float, float] = (0.0, 0.06)
+    gain: tuple[float, float] = (0.6, 1.5)
+    contrast: tuple[float, float] = (0.7, 1.4)
+    speckle_blur_sigma_px: tuple[float, float] = (0.0, 0.9)
+    speckle_blur_p: float = 0.4
+
+
+class TrainParams(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    model: ModelName
+    epochs: int = Field(30, ge=1)
+    batch_size: int = 32
+    lr: float = 2e-3
+    weight_decay: float = 1e-5
+    input_rows: int = 128
+    input_cols: int = 64
+    unet: UNetConfig = UNetConfig()
+    val_seeds: list[int] | None = Field(None, description="held-out phantoms for validation; default the last seed")
+    patience: int = Field(5, description="epochs without a better validation Dice before stopping")
+    max_minutes: float = Field(14.0, description="wall-clock budget; training stops after the epoch that crosses it")
+    seed: int = 0
+    threads: int = 2
+    dice_loss_weight: float = 1.0
+    augment: AugmentParams = AugmentParams()
+
+
+class TrainResult(BaseModel):
+    model_config = ConfigDict(frozen=True)
+
+    weights: Path
+    meta: Path
+    val_metrics: OverlapMetrics
+    epochs_run: int
+    seconds: float
+    n_params: int
+
+
+def augment_sample(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: AugmentParams) -> tuple[np.ndarray, np.ndarray]:
+    """One augmented (image float32 in [0, ~1.5], mask bool) pair at the network's input size."""
+    img = image.astype(np.float32) / 255.0
+    m = mask.astype(np.float32)
+    rows, cols = img.shape
+    if rng.random() < p.flip_lr_p:
+        img, m = img[:, ::-1], m[:, ::-1]
+    angle = float(rng.uniform(-p.rotation_deg, p.rotation_deg))
+    if abs(angle) > 0.5:
+        # rotate about the transducer centre (top middle), as a tilted probe would
+        A = cv2.getRotationMatrix2D((cols / 2.0, 0.0), angle, 1.0)
+        img = cv2.warpAffine(np.ascontiguousarray(img), A, (cols, rows), flags=cv2.INTER_LINEAR, borderValue=0.0)
+        m = cv2.warpAffine(np.ascontiguousarray(m), A, (cols, rows), flags=cv2.INTER_LINEAR, borderValue=0.0)
+    if rng.random() < p.speckle_blur_p:
+        sigma = float(rng.uniform(*p.speckle_blur_sigma_px))
+        if sigma > 0.05:
+            img = cv2.GaussianBlur(np.ascontiguousarray(img), (0, 0), sigma)
+    mean = float(img.mean())
+    img = (img - mean) * float(rng.uniform(*p.contrast)) + mean
+    img = img * float(rng.uniform(*p.gain))
+    img = img + rng.normal(0.0, float(rng.uniform(*p.noise_sigma)), img.shape).astype(np.float32)
+    return np.clip(img, 0.0, 2.0).astype(np.float32), m >= 0.5
+
+
+def _batch_tensors(images: np.ndarray, masks: np.ndarray, idx: np.ndarray, rng: np.random.Generator | None, p: AugmentParams) -> tuple[torch.Tensor, torch.Tensor]:
+    if rng is None:
+        x = images[idx].astype(np.float32) / 255.0
+        y = masks[idx]
+    else:
+        pairs = [augment_sample(images[i], masks[i], rng, p) for i in idx]
+        x = np.stack([a for a, _ in pairs])
+        y = np.stack([b for _, b in pairs])
+    return torch.from_numpy(np.ascontiguousarray(x))[:, None], torch.from_numpy(np.ascontiguousarray(y)).long()
+
+
+def loss_fn(logits: torch.Tensor, target: torch.Tensor, dice_weight: float) -> torch.Tensor:
+    """Cross entropy (the paper's loss) plus a soft Dice term that counters the small foreground."""
+    ce = F.cross_entropy(logits, target)
+    if dice_weight <= 0:
+        return ce
+    prob = torch.softmax(logits, dim=1)[:, 1]
+    t = target.float()
+    inter = (prob * t).sum()
+    soft_dice = (2 * inter + 1.0) / (prob.sum() + t.sum() + 1.0)
+    return ce + dice_weight * (1.0 - soft_dice)
+
+
+def predict_masks(net: UNet, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
+    """Boolean masks at the input size for uint8 frames already at the network's size."""
+    net.eval()
+    out = []
+    with torch.inference_mode():
+        for s in range(0, len(images), batch_size):
+            x = torch.from_numpy(images[s : s + batch_size].astype(np.float32) / 255.0)[:, None]
+            out.append(net(x).argmax(dim=1).numpy().astype(bool))
+    return np.concatenate(out) if out else np.zeros((0,) + images.shape[1:], bool)
+
+
+def _progress_bar(epoch: int, epochs: int, done: int, total: int, loss: float) -> None:
+    width = 24
+    filled = int(width * done / max(total, 1))
+    sys.stderr.write(f"\repoch {epoch}/{epochs} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} loss {loss:.4f}")
+    sys.stderr.flush()
+
+
+def train(
+    model: ModelName,
+    dataset_dir: str | Path,
+    epochs: int = 30,
+    out_dir: str | Path = "logs/weights",
+    seed: int = 0,
+    params: TrainParams | None = None,
+    command: str | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train one model on ``dataset_dir``; write ``<model>.pt`` (state_dict) and ``<model>.json``."""
+    p = (params or TrainParams(model=model)).model_copy(update={"model": model, "epochs": epochs, "seed": seed})
+    torch.set_num_threads(p.threads)
+    torch.manual_seed(p.seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    rng = np.random.default_rng(p.seed)
+    t_start = time.perf_counter()
+
+    manifest = read_manifest(dataset_dir)
+    seeds = sorted({s.seed for s in manifest.shards})
+    val_seeds = p.val_seeds if p.val_seeds is not None else seeds[-1:]
+    train_seeds = [s for s in seeds if s not in val_seeds] or seeds
+    frames_train: Frames = load_frames(dataset_dir, p.input_rows, p.input_cols, seeds=train_seeds)
+    frames_val: Frames = load_frames(dataset_dir, p.input_rows, p.input_cols, seeds=val_seeds)
+    y_train = frames_train.full if model == "full" else frames_train.branch
+    y_val = frames_val.full if model == "full" else frames_val.branch
+
+    net = UNet(p.unet)
+    n_params = count_parameters(net)
+    opt = torch.optim.AdamW(net.parameters(), lr=p.lr, weight_decay=p.weight_decay)
+    steps_per_epoch = int(np.ceil(len(frames_train.images) / p.batch_size))
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=p.lr, total_steps=max(1, p.epochs * steps_per_epoch), pct_start=0.15)
+
+    best_dice, best_state, best_metrics, stale = -1.0, None, None, 0
+    history: list[EpochRecord] = []
+    epochs_run = 0
+    if progress:
+        sys.stderr.write(f"training {model}: {len(y_train)} train frames (seeds {train_seeds}), {len(y_val)} val frames (seeds {val_seeds}), {n_params} params\n")
+    for epoch in range(1, p.epochs + 1):
+        t_epoch = time.perf_counter()
+        net.train()
+        order = rng.permutation(len(y_train))
+        losses = []
+        for b in range(steps_per_epoch):
+            idx = order[b * p.batch_size : (b + 1) * p.batch_size]
+            x, y = _batch_tensors(frames_train.images, y_train, idx, rng, p.augment)
+            opt.zero_grad(set_to_none=True)
+            loss = loss_fn(net(x), y, p.dice_loss_weight)
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(loss.item())
+            if progress:
+                _progress_bar(epoch, p.epochs, b + 1, steps_per_epoch, float(np.mean(losses[-20:])))
+        pred = predict_masks(net, frames_val.images)
+        m = overlap_metrics(pred, y_val)
+        epochs_run = epoch
+        rec = EpochRecord(
+            epoch=epoch,
+            train_loss=float(np.mean(losses)),
+            val_precision=round(m.precision, 4),
+            val_recall=round(m.recall, 4),
+            val_dice=round(m.dice, 4),
+            seconds=round(time.perf_counter() - t_epoch, 1),
+        )
+        history.append(rec)
+        if progress:
+            sys.stderr.write(f"  val P {m.precision:.3f} R {m.recall:.3f} Dice {m.dice:.3f} ({rec.seconds:.0f} s)\n")
+        if m.dice > best_dice:
+            best_dice, best_metrics, stale = m.dice, m, 0
+            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        else:
+            stale += 1
+        if stale >= p.patience:
+            if progress:
+                sys.stderr.write(f"early stop: no better validation Dice for {p.patience} epochs\n")
+            break
+        if (time.perf_counter() - t_start) / 60.0 > p.max_minutes:
+            if progress:
+                sys.stderr.write(f"stop: time budget of {p.max_minutes} min reached\n")
+            break
+
+    assert best_state is not None and best_metrics is not None
+    net.load_state_dict(best_state)
+    seconds = round(time.perf_counter() - t_start, 1)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    pt, js = out / f"{model}.pt", out / f"{model}.json"
+    torch.save(best_state, pt)
+    meta = SegmenterMeta(
+        name=model,
+        unet=p.unet,
+        input_rows=p.input_rows,
+        input_cols=p.input_cols,
+        frame_rows=manifest.frame_rows,
+        frame_cols=manifest.frame_cols,
+        pixel_spacing_mm=manifest.pixel_spacing_mm,
+        data_manifest_hash=manifest.hash,
+        val_metrics=best_metrics,
+        n_params=n_params,
+        epochs_run=epochs_run,
+        train_seconds=seconds,
+        command=command if command is not None else shlex.join(sys.argv),
+        history=history,
+    )
+    js.write_text(meta.model_dump_json(indent=2))
+    return TrainResult(weights=pt, meta=js, val_metrics=best_metrics, epochs_run=epochs_run, seconds=seconds, n_params=n_params)
