@@ -187,3 +187,10 @@ class Rig:
             close = getattr(part, "close", None)
             if close is not None:
                 close()
+
+
+class ProtectiveStop(RuntimeError):
+    """The arm's controller latched a protective stop: motion is refused until it is unlocked.
+
+    Raised by a motion call of any backend; the message says why the controller stopped.
+    """
