@@ -82,25 +82,41 @@ class CancelToken:
 class CancelScope:
     """The token of whatever state runs now; drivers hold the scope, the engine swaps tokens.
 
-    Drivers are built once per run but states come and go, so drivers check
-    ``scope.check()`` rather than keeping a token of their own.
+    Drivers are built once per run but states come and go, so drivers call ``scope.check()``
+    rather than keeping a token of their own. The engine runs each state in a worker thread
+    bound to that state's token: a worker that was abandoned after its grace period keeps
+    its cancelled token, so it can never move the robot while the safe state runs.
+    Cancellers from outside (watchdog threads, signal handlers) cancel the current token.
     """
 
     def __init__(self) -> None:
         self._token = CancelToken()
+        self._local = threading.local()
 
     @property
     def token(self) -> CancelToken:
         return self._token
 
     def enter(self, token: CancelToken) -> None:
+        """Make ``token`` the current one (what outside cancellers hit)."""
         self._token = token
 
+    def bind_thread(self, token: CancelToken) -> None:
+        """Bind ``token`` to the calling thread (what its driver calls check)."""
+        self._local.token = token
+
+    def _checked(self) -> CancelToken:
+        return getattr(self._local, "token", None) or self._token
+
     def check(self) -> None:
-        self._token.check()
+        self._checked().check()
 
     def cancel(self, reason: CancelReason) -> bool:
         return self._token.cancel(reason)
 
     def is_cancelled(self) -> bool:
-        return self._token.is_cancelled()
+        return self._checked().is_cancelled()
+
+    def wait(self, seconds: float) -> bool:
+        """Wall-clock sleep that wakes early when the calling thread's token is cancelled."""
+        return self._checked().wait(seconds)

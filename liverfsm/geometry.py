@@ -133,3 +133,22 @@ def T_from_sitk_transform(tx: sitk.Transform) -> np.ndarray:
     origin = np.asarray(tx.TransformPoint((0.0, 0.0, 0.0)))
     cols = [np.asarray(tx.TransformPoint(tuple(e))) - origin for e in np.eye(3)]
     return make_T(np.stack(cols, axis=1), origin)
+
+
+def T_probe_from_image(shape: tuple[int, int], spacing_mm: tuple[float, float]) -> np.ndarray:
+    """Map a US pixel's continuous index (col, row, 0, 1) to the probe (TCP) frame, in mm.
+
+    The probe frame is the TCP of :func:`probe_down_pose`: tool z points into the body,
+    tool y runs against base y. Column ``cols/2`` lies under the transducer centre, row 0 at
+    the transducer face, so in the base frame (no yaw) columns increase along +y and rows
+    along -z, as in the paper's Algorithm 3 (a1 = y, a2 = -z, O half the width to the left).
+    """
+    rows, cols = shape
+    s_row, s_col = spacing_mm
+    T = np.zeros((4, 4))
+    T[1, 0] = -s_col  # col -> -tool y (= +base y)
+    T[2, 1] = s_row  # row -> +tool z (= depth)
+    T[1, 3] = (cols / 2.0 - 0.5) * s_col  # pixel centres symmetric about the centre line
+    T[2, 3] = 0.5 * s_row
+    T[3, 3] = 1.0
+    return T

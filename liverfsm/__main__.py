@@ -1,0 +1,7 @@
+"""``python -m liverfsm`` is the ``liverfsm`` command."""
+
+import sys
+
+from liverfsm.cli import main
+
+sys.exit(main())

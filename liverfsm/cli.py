@@ -1,0 +1,274 @@
+"""The ``liverfsm`` command: run | validate | graph | states | schema, plus commands that
+installed packages add through the ``liverfsm.commands`` entry-point group (phantom, train,
+eval, sim-ur, doctor, ...).
+
+Bad input exits 2 with one ``file:line: what is wrong`` line per problem and no traceback
+(``--debug`` shows it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import yaml
+from pydantic import BaseModel
+
+from liverfsm.backend import RunOptions
+from liverfsm.engine import EXIT_BAD_INPUT, EXIT_FAILURE, Engine
+from liverfsm.graph import to_dot, to_mermaid
+from liverfsm.mission import LoadedMission, Mission, load_mission
+from liverfsm.operator import AutoApprove, TerminalOperator
+from liverfsm.plugin import RegistryError, command_entry_points, state_registry
+from liverfsm.yamlsource import SourceError
+
+
+class RunInfo(BaseModel):
+    """run.json: how a run was started, so ``--resume`` can rebuild it."""
+
+    mission_file: str
+    base_dir: str
+    overrides: list[str]
+    backend: str
+    options: RunOptions
+    autonomy: str
+
+
+def _print_problems(exc: SourceError) -> int:
+    for problem in exc.problems:
+        print(problem.format(), file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _default_run_dir(name: str) -> Path:
+    stamp = dt.datetime.now(dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
+    return Path("logs") / f"{name}-{stamp}"
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    resume = Path(args.resume) if args.resume else None
+    overrides = list(args.set or [])
+    if resume is not None:
+        info_path = resume / "run.json"
+        if not info_path.exists():
+            print(f"{resume}: not a run directory with a checkpoint (no run.json)", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        if not (resume / "checkpoint" / "state.json").exists():
+            print(f"{resume}: no completed state to resume after (no checkpoint)", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        info = RunInfo.model_validate_json(info_path.read_text())
+        mission_path = resume / "mission.yaml"
+        options = info.options
+        base_dir = info.base_dir
+    else:
+        if not args.mission:
+            print("liverfsm run: a MISSION file (or --resume RUN_DIR) is required", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        mission_path = Path(args.mission)
+        options = RunOptions(seed=args.seed, profile=args.profile, faults=list(args.fault or []))
+        base_dir = None
+    try:
+        mission = load_mission(mission_path, overrides, backend_override=args.backend)
+    except SourceError as exc:
+        return _print_problems(exc)
+    if base_dir is not None:
+        mission.base_dir = base_dir
+    needs_operator = [n for n, rs in mission.states.items() if rs.spec.approve]
+    if args.autonomy == "supervised" and needs_operator and not sys.stdin.isatty():
+        print(
+            f"{mission_path}: states {', '.join(needs_operator)} need operator approval but no terminal is attached; "
+            "run with a terminal or --autonomy full",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    run_dir = Path(args.out) if args.out else _default_run_dir(mission.name)
+    if run_dir.exists() and any(run_dir.iterdir()):
+        print(f"{run_dir}: output directory is not empty", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    run_dir.mkdir(parents=True, exist_ok=True)
+    options = options.model_copy(update={"run_dir": run_dir})
+    (run_dir / "mission.yaml").write_text(yaml.safe_dump(mission.document.data, sort_keys=False))
+    info = RunInfo(
+        mission_file=str(mission_path),
+        base_dir=mission.base_dir,
+        overrides=overrides,
+        backend=mission.model.drivers.backend,
+        options=options,
+        autonomy=args.autonomy,
+    )
+    (run_dir / "run.json").write_text(info.model_dump_json(indent=1))
+    if resume is not None:
+        state = json.loads((resume / "checkpoint" / "state.json").read_text())
+        print(f"resuming {resume} after state {state['completed']} ({state['outcome']}); continuing at {state['next_state']}")
+    operator = TerminalOperator() if args.autonomy == "supervised" else AutoApprove()
+    viewer = None if args.viewer in (None, "none") else args.viewer
+    engine = Engine(
+        mission,
+        run_dir,
+        options=options,
+        operator=operator,
+        record=not args.no_record,
+        viewer=viewer,
+        resume_from=resume,
+    )
+    print(f"running {mission.name} -> {run_dir}", flush=True)
+    result = engine.run()
+    reason = f" ({result.reason})" if result.reason else ""
+    print(f"{result.outcome}: final state {result.final_state}{reason}; see {run_dir}/summary.json")
+    return result.exit_code
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    try:
+        mission = load_mission(args.mission, list(args.set or []), backend_override=args.backend)
+    except SourceError as exc:
+        return _print_problems(exc)
+    print(f"{args.mission}: ok ({len(mission.states)} states, initial {mission.model.initial}, safe state {mission.model.safe_state})")
+    return 0
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    try:
+        mission = load_mission(args.mission, list(args.set or []))
+    except SourceError as exc:
+        return _print_problems(exc)
+    sys.stdout.write(to_mermaid(mission) if args.format == "mermaid" else to_dot(mission))
+    return 0
+
+
+def _field_rows(model: type[BaseModel]) -> list[str]:
+    rows = []
+    for name, field in model.model_fields.items():
+        ann = getattr(field.annotation, "__name__", None) or str(field.annotation).replace("typing.", "")
+        default = "required" if field.is_required() else repr(field.get_default(call_default_factory=True))
+        bounds = " ".join(str(m) for m in field.metadata)
+        rows.append(f"      {name}: {ann} = {default}{'  [' + bounds + ']' if bounds else ''}  {field.description or ''}".rstrip())
+    return rows
+
+
+def cmd_states(args: argparse.Namespace) -> int:
+    registry = state_registry()
+    for name in registry.names():
+        try:
+            cls = registry.get(name)
+        except RegistryError as exc:
+            print(f"{name}: cannot load ({exc})")
+            continue
+        print(f"{name}  ({cls.__module__}:{cls.__qualname__})")
+        if cls.description or cls.__doc__:
+            print(f"    {(cls.description or (cls.__doc__ or '').strip().splitlines()[0])}")
+        print(f"    outcomes: {', '.join(cls.outcomes)}")
+        if cls.reads or cls.writes:
+            print(f"    reads: {', '.join(cls.reads) or '-'}; writes: {', '.join(cls.writes) or '-'}")
+        rows = _field_rows(cls.Params)
+        print("    params:" + ("" if rows else " none"))
+        for row in rows:
+            print(row)
+    return 0
+
+
+def mission_schema() -> dict[str, Any]:
+    """JSON Schema of a mission file, with each plugin's params under an if/then on ``plugin``."""
+    schema = Mission.model_json_schema()
+    defs = schema.setdefault("$defs", {})
+    registry = state_registry()
+    rules = []
+    names = []
+    for name in registry.names():
+        try:
+            cls = registry.get(name)
+        except RegistryError:
+            continue
+        names.append(name)
+        params = cls.Params.model_json_schema(ref_template="#/$defs/{model}")
+        defs.update(params.pop("$defs", {}))
+        rules.append({"if": {"properties": {"plugin": {"const": name}}, "required": ["plugin"]}, "then": {"properties": {"params": params}}})
+    state_def = defs["StateSpec"]
+    state_def["allOf"] = rules
+    state_def["properties"]["plugin"] = {
+        "anyOf": [{"enum": names}, {"type": "string", "pattern": r"^[\w.]+:[\w.]+$"}, {"type": "null"}],
+        "description": "plugin name or module:Class",
+    }
+    schema["title"] = "liverfsm mission"
+    return schema
+
+
+def cmd_schema(args: argparse.Namespace) -> int:
+    print(json.dumps(mission_schema(), indent=2))
+    return 0
+
+
+def _add_mission_args(p: argparse.ArgumentParser, mission_optional: bool = False) -> None:
+    p.add_argument("mission", nargs="?" if mission_optional else None, help="mission YAML file")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override a mission value (dotted path, YAML value); repeatable")
+    p.add_argument("--backend", choices=None, help="driver backend (sim | hardware | ...), overrides drivers.backend")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="liverfsm", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="run a mission")
+    _add_mission_args(p, mission_optional=True)
+    p.add_argument("--seed", type=int, help="sim: phantom and placement seed")
+    p.add_argument("--profile", choices=["ideal", "bench", "hard"], help="sim: difficulty profile")
+    p.add_argument("--fault", action="append", metavar="KIND@STATE", help="sim: inject a fault while STATE runs; repeatable")
+    p.add_argument("--out", help="run directory (default logs/<mission>-<UTC time>)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a run after its last completed state")
+    p.add_argument("--autonomy", choices=["supervised", "full"], default="supervised", help="supervised: states marked approve wait for the operator")
+    p.add_argument("--no-record", action="store_true", help="do not write run.rrd")
+    p.add_argument("--viewer", default=None, help="stream live: 'spawn' or a rerun gRPC address")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("validate", help="check a mission without running it")
+    _add_mission_args(p)
+    p.set_defaults(func=cmd_validate)
+
+    p = sub.add_parser("graph", help="draw a mission's state machine")
+    _add_mission_args(p)
+    p.add_argument("--format", choices=["mermaid", "dot"], default="mermaid")
+    p.set_defaults(func=cmd_graph)
+
+    p = sub.add_parser("states", help="list state plugins with outcomes and params")
+    p.set_defaults(func=cmd_states)
+
+    p = sub.add_parser("schema", help="print the JSON Schema of mission files")
+    p.set_defaults(func=cmd_schema)
+
+    for ep in command_entry_points():
+        try:
+            ep.load()(sub)
+        except Exception as exc:  # a broken add-on must not break the core commands
+            print(f"liverfsm: command {ep.name!r} unavailable: {exc}", file=sys.stderr)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except SourceError as exc:
+        return _print_problems(exc)
+    except (FileNotFoundError, ValueError) as exc:
+        if args.debug:
+            raise
+        print(f"liverfsm {args.command}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except KeyboardInterrupt:
+        return 130
+    except Exception as exc:
+        if args.debug:
+            raise
+        print(f"liverfsm {args.command}: {type(exc).__name__}: {exc} (run with --debug for the traceback)", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,180 @@
+"""YAML documents that remember where each value came from, for file:line error messages.
+
+The mission is loaded as plain data plus a map from each key path to its line; ``--set``
+overrides record their own origin, so an error in an override names the override.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import re
+
+import yaml
+
+Path_ = tuple[Any, ...]
+
+
+class MissionLoader(yaml.SafeLoader):
+    """YAML 1.2 booleans: only true/false. YAML 1.1 would read the key ``on:`` as True."""
+
+
+MissionLoader.yaml_implicit_resolvers = {
+    ch: [(tag, rx) for tag, rx in resolvers if tag != "tag:yaml.org,2002:bool"]
+    for ch, resolvers in yaml.SafeLoader.yaml_implicit_resolvers.items()
+}
+MissionLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:bool", re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF")
+)
+
+
+def load_yaml(text: str) -> Any:
+    """Parse YAML with the mission loader's rules."""
+    return yaml.load(text, Loader=MissionLoader)  # noqa: S506 - a SafeLoader subclass
+
+
+class SourceError(Exception):
+    """Problems found while reading or checking a document, each already located."""
+
+    def __init__(self, problems: list["Problem"]) -> None:
+        super().__init__("\n".join(p.format() for p in problems))
+        self.problems = problems
+
+
+@dataclass(frozen=True)
+class Problem:
+    where: str  # "missions/x.yaml:14" or "--set #1"
+    path: str  # "states.HVSearch.params.area_threshold_px" ("" for the whole file)
+    message: str
+
+    def format(self) -> str:
+        return f"{self.where}: {self.path}: {self.message}" if self.path else f"{self.where}: {self.message}"
+
+
+@dataclass
+class Document:
+    """Plain data from a YAML file with the line of each key path (1-based)."""
+
+    file: str
+    data: Any
+    lines: dict[Path_, int] = field(default_factory=dict)
+    overrides: dict[Path_, str] = field(default_factory=dict)  # path -> "--set #n"
+
+    def where(self, path: Path_) -> str:
+        """The best origin for ``path``: an override, else the nearest line that exists."""
+        for n in range(len(path), -1, -1):
+            prefix = tuple(path[:n])
+            if prefix in self.overrides:
+                return f"{self.file} ({self.overrides[prefix]})"
+            if prefix in self.lines:
+                return f"{self.file}:{self.lines[prefix]}"
+        return f"{self.file}:1"
+
+    def problem(self, path: Path_, message: str) -> Problem:
+        return Problem(self.where(path), dotted(path), message)
+
+
+def dotted(path: Path_) -> str:
+    return ".".join(f"[{p}]" if isinstance(p, int) else str(p) for p in path).replace(".[", "[")
+
+
+def load_document(path: str | Path) -> Document:
+    """Read a YAML file; syntax errors become located problems."""
+    text_path = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SourceError([Problem(text_path, "", "file not found")]) from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SourceError([Problem(text_path, "", f"cannot read: {exc}")]) from None
+    return parse_document(text, text_path)
+
+
+def parse_document(text: str, name: str) -> Document:
+    try:
+        node = yaml.compose(text, Loader=MissionLoader)
+        data = load_yaml(text)
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        line = mark.line + 1 if mark is not None else 1
+        msg = " ".join(str(x) for x in (exc.context, exc.problem) if x)
+        raise SourceError([Problem(f"{name}:{line}", "", f"YAML syntax error: {msg}")]) from None
+    except yaml.YAMLError as exc:
+        raise SourceError([Problem(f"{name}:1", "", f"YAML error: {exc}")]) from None
+    lines: dict[Path_, int] = {}
+    if node is not None:
+        _walk(node, (), lines)
+    return Document(name, data if data is not None else {}, lines)
+
+
+def _walk(node: yaml.Node, path: Path_, lines: dict[Path_, int]) -> None:
+    lines.setdefault(path, node.start_mark.line + 1)
+    if isinstance(node, yaml.MappingNode):
+        for key_node, value_node in node.value:
+            key = load_yaml(yaml.serialize(key_node))
+            child = (*path, key)
+            lines[child] = key_node.start_mark.line + 1
+            _walk(value_node, child, lines)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _walk(item, (*path, i), lines)
+
+
+def parse_override(text: str) -> tuple[Path_, Any]:
+    """``a.b.c=VALUE`` -> (("a", "b", "c"), VALUE parsed as YAML); ValueError if malformed."""
+    key, sep, raw = text.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ValueError(f"--set {text!r}: expected KEY=VALUE with a dotted KEY")
+    parts: list[Any] = []
+    for part in key.split("."):
+        if not part:
+            raise ValueError(f"--set {text!r}: empty name in {key!r}")
+        parts.append(int(part) if part.isdigit() else part)
+    try:
+        value = load_yaml(raw) if raw.strip() else None
+    except yaml.YAMLError as exc:
+        raise ValueError(f"--set {text!r}: value is not valid YAML ({exc.__class__.__name__})") from None
+    return tuple(parts), value
+
+
+def apply_overrides(doc: Document, overrides: list[str]) -> Document:
+    """Apply ``--set`` overrides in order; a path whose parent does not exist is an error."""
+    problems: list[Problem] = []
+    for n, text in enumerate(overrides, start=1):
+        label = f"--set #{n}"
+        try:
+            path, value = parse_override(text)
+        except ValueError as exc:
+            problems.append(Problem(label, "", str(exc)))
+            continue
+        parent: Any = doc.data
+        ok = True
+        for i, part in enumerate(path[:-1]):
+            if isinstance(parent, dict) and part in parent and isinstance(parent[part], (dict, list)):
+                parent = parent[part]
+            elif isinstance(parent, list) and isinstance(part, int) and 0 <= part < len(parent):
+                parent = parent[part]
+            else:
+                problems.append(Problem(label, dotted(path[: i + 1]), f"does not exist in {doc.file} (from --set {text})"))
+                ok = False
+                break
+        if not ok:
+            continue
+        leaf = path[-1]
+        if isinstance(parent, list):
+            if not (isinstance(leaf, int) and 0 <= leaf < len(parent)):
+                problems.append(Problem(label, dotted(path), f"no such list item (from --set {text})"))
+                continue
+            parent[leaf] = value
+        elif isinstance(parent, dict):
+            parent[leaf] = value
+        else:
+            problems.append(Problem(label, dotted(path[:-1]), f"is not a mapping (from --set {text})"))
+            continue
+        doc.overrides[path] = f"--set {text}"
+    if problems:
+        raise SourceError(problems)
+    return doc
