@@ -1,0 +1,126 @@
+"""3D vessel volumes: the acquired H_US (paper Algorithm 3) and the CT annotation H_CT.
+
+``stack_masks`` turns the full-vessel masks of a sweep into a SimpleITK image whose physical
+space is the robot base frame, so Algorithm 4 can register it against the CT annotation
+without any hand-written axis flips: every axis comes from the probe poses and
+:func:`liverfsm.geometry.T_probe_from_image`.
+
+Index convention of the returned image (SimpleITK order i, j, k):
+- i = US column (lateral), direction = the probe's column axis (base +y without yaw);
+- j = US row (depth), direction = the probe's depth axis (base -z);
+- k = frame number, direction = the sweep direction (base +x for a sweep along +x).
+
+This is the paper's ``[x, y, -z]`` with the frame axis first in numpy order: the array is
+``(n, rows, cols)`` exactly as the masks were stacked.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import SimpleITK as sitk
+
+from liverfsm.geometry import T_probe_from_image
+
+HEPATIC_VEIN_LABELS: tuple[int, ...] = (1, 2, 3, 4)
+"""IVC, RHV, MHV, LHV. Label 5 (portal vein) is not a hepatic vein and is left out of H_CT."""
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    if n < 1e-12:
+        raise ValueError("zero-length vector")
+    return v / n
+
+
+def stack_masks(
+    masks: np.ndarray,
+    poses: Sequence[np.ndarray],
+    spacing_mm: tuple[float, float],
+    *,
+    spacing_tol: float = 0.1,
+    line_tol_mm: float = 0.5,
+    angle_tol_deg: float = 1.0,
+) -> sitk.Image:
+    """Paper Algorithm 3: stack n binary masks taken at equally spaced poses into H_US.
+
+    ``masks`` is ``(n, rows, cols)``, ``poses[i]`` the ``T_base_from_probe`` of frame i and
+    ``spacing_mm`` the frames' (row, col) pixel spacing. The slice spacing is the waypoint
+    spacing ``L / (n - 1)`` (the paper writes ``L / n``, an off-by-one: n frames span n - 1
+    gaps). Origin and in-plane axes come from the first pose through ``T_probe_from_image``,
+    which puts the origin half the image width to the side of ``w0`` as the paper's line 8.
+
+    Raises ``ValueError`` when the poses are not a straight, equally spaced sweep at one probe
+    orientation normal to the image plane (relative step tolerance ``spacing_tol``, off-line
+    distance ``line_tol_mm``, orientation ``angle_tol_deg``): such a stack would not be a
+    regular image and registering it would silently be wrong.
+    """
+    m = np.asarray(masks)
+    if m.ndim != 3:
+        raise ValueError(f"masks must be (n, rows, cols), got shape {m.shape}")
+    n, rows, cols = m.shape
+    if len(poses) != n:
+        raise ValueError(f"{n} masks but {len(poses)} poses")
+    if n < 2:
+        raise ValueError("need at least 2 frames to define a slice spacing")
+    P = np.asarray([np.asarray(T, dtype=float) for T in poses])
+    if P.shape != (n, 4, 4):
+        raise ValueError("poses must be 4x4 matrices")
+
+    R0 = P[0, :3, :3]
+    for i in range(1, n):
+        cos = np.clip((np.trace(R0.T @ P[i, :3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+        angle = np.degrees(np.arccos(cos))
+        if angle > angle_tol_deg:
+            raise ValueError(f"frame {i} orientation differs from frame 0 by {angle:.2f} deg (> {angle_tol_deg})")
+
+    w = P[:, :3, 3]
+    sweep = w[-1] - w[0]
+    length = float(np.linalg.norm(sweep))
+    if length < 1e-6:
+        raise ValueError("poses do not move: sweep length is zero")
+    axis = sweep / length
+    steps = np.diff(w, axis=0)
+    along = steps @ axis
+    step = length / (n - 1)
+    if np.any(np.abs(along - step) > spacing_tol * step):
+        worst = int(np.argmax(np.abs(along - step)))
+        raise ValueError(
+            f"waypoints not equally spaced: step {worst} is {along[worst]:.3f} mm, expected {step:.3f} mm"
+        )
+    rel = w - w[0]
+    off_line = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
+    if off_line.max() > line_tol_mm:
+        raise ValueError(f"waypoints not colinear: frame {int(off_line.argmax())} is {off_line.max():.3f} mm off the line")
+
+    T_base_from_image = P[0] @ T_probe_from_image((rows, cols), spacing_mm)
+    a_col = _unit(T_base_from_image[:3, 0])
+    a_row = _unit(T_base_from_image[:3, 1])
+    normal = np.cross(a_col, a_row)
+    tilt = np.degrees(np.arccos(np.clip(abs(float(normal @ axis)), -1.0, 1.0)))
+    if tilt > angle_tol_deg:
+        raise ValueError(
+            f"sweep direction is {tilt:.2f} deg off the image-plane normal (> {angle_tol_deg}); "
+            "sweep along the probe's slice normal"
+        )
+
+    image = sitk.GetImageFromArray((m != 0).astype(np.uint8))
+    s_row, s_col = spacing_mm
+    image.SetSpacing((float(s_col), float(s_row), step))
+    image.SetOrigin(tuple(float(v) for v in T_base_from_image[:3, 3]))
+    direction = np.stack([a_col, a_row, axis], axis=1)
+    image.SetDirection(tuple(float(v) for v in direction.ravel()))
+    return image
+
+
+def hv_volume_from_labels(label: sitk.Image, labels: Sequence[int] = HEPATIC_VEIN_LABELS) -> sitk.Image:
+    """H_CT: a binary uint8 image (same geometry) of the voxels whose label is in ``labels``.
+
+    The default keeps IVC and the three hepatic veins and drops the portal veins (label 5),
+    which the US full-vessel model is trained not to report.
+    """
+    arr = sitk.GetArrayViewFromImage(label)
+    out = sitk.GetImageFromArray(np.isin(arr, np.asarray(labels)).astype(np.uint8))
+    out.CopyInformation(label)
+    return out
