@@ -1,0 +1,93 @@
+"""``liverfsm sim-ur``: run the fake UR controller on a loopback address, serving the twin's arm.
+
+``python -m liverfsm.drivers.sim.fake_ur --host 127.0.0.5`` runs the same thing. Faults are
+``KIND@AT_S[:DURATION_S[:FORCE_N]]``, e.g. ``--fault force_spike@2.0:0.05:80`` or
+``--fault drop@5`` (ports closed for good) or ``--fault protective_stop@3``; the control
+port (JSON lines) injects them at run time too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ipaddress
+
+import numpy as np
+
+from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, FaultSpec, FlatSurface
+from liverfsm.drivers.sim.robot import ArmParams, SimArm
+from liverfsm.geometry import probe_down_pose
+
+PROFILES = ("ideal", "bench", "hard")
+
+
+def arm_params_for(profile: str) -> ArmParams:
+    """The arm physics of a difficulty profile: ``ideal`` has a perfect sensor and arm."""
+    if profile == "ideal":
+        return ArmParams(force_noise_n=0.0, torque_noise_nmm=0.0, force_bias_n=0.0, force_drift_n_per_sqrt_s=0.0, repeatability_mm=0.0)
+    if profile == "hard":
+        return ArmParams(force_noise_n=0.8, force_bias_n=5.0, force_drift_n_per_sqrt_s=0.1, repeatability_mm=0.2)
+    return ArmParams()
+
+
+def parse_fault(text: str) -> FaultSpec:
+    """``KIND@AT_S[:DURATION_S[:FORCE_N]]`` -> FaultSpec (argparse type)."""
+    try:
+        kind, _, rest = text.partition("@")
+        parts = rest.split(":") if rest else []
+        spec: dict[str, object] = {"kind": kind, "at_s": float(parts[0]) if parts else 0.0}
+        if len(parts) > 1 and parts[1]:
+            spec["duration_s"] = float(parts[1])
+        if len(parts) > 2 and parts[2]:
+            spec["force_n"] = float(parts[2])
+        return FaultSpec.model_validate(spec)
+    except Exception as e:
+        raise argparse.ArgumentTypeError(f"bad fault {text!r} (KIND@AT_S[:DURATION_S[:FORCE_N]], KIND in drop, protective_stop, force_spike): {e}")
+
+
+def loopback(text: str) -> str:
+    try:
+        addr = ipaddress.ip_address(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e))
+    if not addr.is_loopback:
+        raise argparse.ArgumentTypeError(f"{text} is not a loopback address (the fake serves 127.0.0.0/8 only)")
+    return text
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", type=loopback, required=True, help="loopback address to serve on, e.g. 127.0.0.5")
+    p.add_argument("--seed", type=int, default=0, help="seed of the arm's sensor noise and repeatability")
+    p.add_argument("--profile", choices=PROFILES, default="bench", help="difficulty profile of the arm physics")
+    p.add_argument("--fault", type=parse_fault, action="append", default=[], help="KIND@AT_S[:DURATION_S[:FORCE_N]]")
+    p.add_argument("--surface-z-mm", type=float, default=120.0, help="height of the flat body top (no phantom)")
+    p.add_argument("--start-mm", type=float, nargs=3, default=(500.0, 0.0, 250.0), help="initial probe tip position")
+    p.add_argument("--control-port", type=int, default=CONTROL_PORT, help="JSON-lines fault/status port")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="sim-ur", description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return p
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add ``sim-ur`` to the ``liverfsm`` command line."""
+    p = subparsers.add_parser("sim-ur", help="fake UR controller serving the twin's arm over RTDE", description=__doc__)
+    add_arguments(p)
+    p.set_defaults(func=run_from_args)
+
+
+def build_controller(args: argparse.Namespace) -> FakeURController:
+    params = FakeURParams(host=args.host, faults=list(args.fault), control_port=args.control_port)
+    T0 = probe_down_pose(np.asarray(args.start_mm, dtype=float))
+    arm = SimArm(FlatSurface(args.surface_z_mm), arm_params_for(args.profile), args.seed, T0)
+    return FakeURController(params, arm)
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    controller = build_controller(args)
+    try:
+        controller.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    return 0
