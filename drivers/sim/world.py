@@ -1,0 +1,132 @@
+"""The twin's ground truth: where the phantom lies, where the tools really are, what is where.
+
+Only the simulator and the evaluation read a :class:`SimWorld`; the pipeline never does
+(it reaches the states as ``rig.truth`` for the summary's error fields only).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import SimpleITK as sitk
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from liverfsm.drivers.sim.phantom import Phantom
+from liverfsm.geometry import apply, image_T_physical_from_index, invert, make_T, matrix_from_rotvec, rot_z
+
+
+Range = tuple[float, float]
+
+
+class PlacementRanges(BaseModel):
+    """Where a trial puts the phantom on the table: uniform draws, base frame (mm, degrees)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    x_mm: Range = Field((380.0, 480.0), description="body centre along base x (inferior-superior)")
+    y_mm: Range = Field((-60.0, 60.0), description="body centre along base y (left-right)")
+    yaw_deg: Range = Field((-5.0, 5.0), description="rotation about base z")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> PlacementRanges:
+        for name in ("x_mm", "y_mm", "yaw_deg"):
+            lo, hi = getattr(self, name)
+            if lo > hi:
+                raise ValueError(f"placement {name}: lower bound {lo} above upper bound {hi}")
+        return self
+
+
+class CalibrationError(BaseModel):
+    """How far the true tool offsets lie from the calibrated ones (std per axis, drawn per trial)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    probe_offset_mm: float = Field(1.0, ge=0, description="probe tip position error, std per axis")
+    probe_tilt_deg: float = Field(0.5, ge=0, description="probe axis rotation error, std per axis")
+    camera_offset_mm: float = Field(1.5, ge=0, description="camera position error, std per axis")
+    camera_rotation_deg: float = Field(0.5, ge=0, description="camera rotation error, std per axis")
+
+
+def draw_placement(ranges: PlacementRanges, rng: np.random.Generator, table_z_mm: float = 0.0) -> np.ndarray:
+    """T_base_from_phantom: a translation on the table and a yaw, uniform within the ranges."""
+    x = rng.uniform(*ranges.x_mm)
+    y = rng.uniform(*ranges.y_mm)
+    yaw = np.deg2rad(rng.uniform(*ranges.yaw_deg))
+    return make_T(rot_z(yaw), np.array([x, y, table_z_mm]))
+
+
+def draw_tool_error(offset_mm: float, rotation_deg: float, rng: np.random.Generator) -> np.ndarray:
+    """T_calibrated_from_true of one tool: a small rotation and offset (std per axis)."""
+    rv = rng.normal(0.0, np.deg2rad(rotation_deg), 3)
+    t = rng.normal(0.0, offset_mm, 3)
+    return make_T(matrix_from_rotvec(rv), t)
+
+
+def draw_calibration_truth(
+    err: CalibrationError, T_flange_from_probe: np.ndarray, T_flange_from_camera: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The true T_flange_from_probe and T_flange_from_camera behind the calibrated ones."""
+    E_probe = draw_tool_error(err.probe_offset_mm, err.probe_tilt_deg, rng)
+    E_camera = draw_tool_error(err.camera_offset_mm, err.camera_rotation_deg, rng)
+    return T_flange_from_probe @ E_probe, T_flange_from_camera @ E_camera
+
+
+@dataclass
+class SimWorld:
+    """The truth of one trial.
+
+    ``T_flange_from_probe`` / ``T_flange_from_camera`` are the TRUE tool offsets (the rig's
+    :class:`~liverfsm.drivers.base.Calibration` holds the calibrated ones). The world is
+    also the arm's :class:`~liverfsm.drivers.sim.robot.SurfaceModel` (base frame).
+    """
+
+    phantom: Phantom
+    T_base_from_phantom: np.ndarray
+    T_flange_from_probe: np.ndarray
+    T_flange_from_camera: np.ndarray
+    table_z_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        self._T_phantom_from_base = invert(self.T_base_from_phantom)
+
+    @property
+    def T_base_from_ct(self) -> np.ndarray:
+        """The true ^pT_c: CT (LPS mm) to the robot base."""
+        return self.T_base_from_phantom @ self.phantom.T_phantom_from_ct
+
+    def ct_to_base(self, points_ct: np.ndarray) -> np.ndarray:
+        """CT physical points (LPS mm, (3,) or (n, 3)) to the base frame."""
+        return apply(self.T_base_from_ct, points_ct)
+
+    def base_to_ct(self, points_base: np.ndarray) -> np.ndarray:
+        return apply(invert(self.T_base_from_ct), points_base)
+
+    def base_to_phantom(self, points_base: np.ndarray) -> np.ndarray:
+        return apply(self._T_phantom_from_base, points_base)
+
+    def surface_z_mm(self, x_mm: float | np.ndarray, y_mm: float | np.ndarray) -> float | np.ndarray:
+        """Top of the body in the base frame (NaN off the body): the arm's contact surface."""
+        x = np.asarray(x_mm, dtype=float)
+        y = np.asarray(y_mm, dtype=float)
+        T = self._T_phantom_from_base
+        px = T[0, 0] * x + T[0, 1] * y + T[0, 3]
+        py = T[1, 0] * x + T[1, 1] * y + T[1, 3]
+        z = np.asarray(self.phantom.surface_z_mm(px, py), dtype=float) + self.T_base_from_phantom[2, 3]
+        return z if z.ndim else float(z)
+
+    def hv_label_at(self, points_base: np.ndarray) -> np.ndarray:
+        """HV label (``HVLabel`` values, 0 = none) at base-frame points, nearest CT voxel."""
+        image = self.phantom.hv_label_image()
+        p_ct = np.atleast_2d(self.base_to_ct(points_base))
+        ijk = np.rint(apply(invert(image_T_physical_from_index(image)), p_ct)).astype(np.intp)
+        arr = sitk.GetArrayViewFromImage(image)  # (k, j, i)
+        size = np.asarray(image.GetSize())
+        ok = np.all((ijk >= 0) & (ijk < size), axis=1)
+        ijk = np.where(ok[:, None], ijk, 0)
+        out = np.asarray(arr)[ijk[:, 2], ijk[:, 1], ijk[:, 0]]
+        return np.where(ok, out, 0).astype(np.uint8)
+
+    def targets_base_mm(self) -> np.ndarray:
+        """The phantom's default follow-up targets, in the base frame (the truth)."""
+        return self.ct_to_base(self.phantom.default_targets_ct_mm())
