@@ -15,6 +15,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from liverfsm.backend import NoSettings
 from liverfsm.guard import Guard, GuardError
 from liverfsm.plugin import (
     Input,
@@ -31,6 +32,8 @@ from liverfsm.yamlsource import Document, Problem, SourceError, apply_overrides,
 NAME_PATTERN = r"^[A-Za-z][A-Za-z0-9_]*$"
 # Outcomes the engine itself can produce besides a plugin's own.
 GUARD_FAILED = "guard_failed"
+# Mappings a --set may create when the file leaves them out.
+OPTIONAL_SECTIONS = frozenset({"params", "on", "retry", "drivers", "inputs"})
 TIMEOUT = "timeout"
 
 
@@ -178,7 +181,7 @@ def load_mission(
     """Read, override and check a mission; raise SourceError with every problem found."""
     doc = load_document(path)
     if overrides:
-        apply_overrides(doc, overrides)
+        apply_overrides(doc, overrides, creatable=OPTIONAL_SECTIONS)
     if backend_override is not None and isinstance(doc.data, dict):
         drivers = doc.data.setdefault("drivers", {})
         if isinstance(drivers, dict):
@@ -219,6 +222,11 @@ def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMiss
             if spec.params:
                 problems.append(doc.problem((*where, "params"), "a terminal state takes no params"))
             continue
+        for outcome, dest in spec.on.items():
+            if dest not in names:
+                problems.append(doc.problem((*where, "on", outcome), f"transition to undefined state {dest!r}"))
+            if name == model.safe_state and dest == name:
+                problems.append(doc.problem((*where, "on", outcome), "the safe state cannot re-enter itself"))
         if spec.plugin is None:
             problems.append(doc.problem(where, "needs a 'plugin' (or 'terminal: success|failure')"))
             continue
@@ -239,15 +247,11 @@ def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMiss
         declared = set(rs.plugin.outcomes)
         extra = {GUARD_FAILED} if spec.guard else set()
         allowed = declared | extra | {TIMEOUT}
-        for outcome, dest in spec.on.items():
+        for outcome in spec.on:
             if outcome not in allowed:
                 problems.append(
                     doc.problem((*where, "on", outcome), f"plugin {spec.plugin!r} has no outcome {outcome!r} (it declares {', '.join(sorted(declared))})")
                 )
-            if dest not in names:
-                problems.append(doc.problem((*where, "on", outcome), f"transition to undefined state {dest!r}"))
-            if name == model.safe_state and dest == name:
-                problems.append(doc.problem((*where, "on", outcome), "the safe state cannot re-enter itself"))
         retry_on = set(spec.retry.on) if spec.retry else set()
         for i, outcome in enumerate(spec.retry.on if spec.retry else []):
             if outcome not in allowed:
@@ -292,12 +296,12 @@ def _check_backend(doc: Document, model: Mission, problems: list[Problem]) -> tu
         backend = backend_registry().get(name)
     except RegistryError as exc:
         problems.append(doc.problem(("drivers", "backend"), str(exc)))
-        return None, BaseModel()
+        return None, NoSettings()
     try:
         settings = backend.Settings.model_validate(settings_raw)
     except ValidationError as exc:
         problems.extend(_validation_problems(doc, exc, ("drivers",)))
-        return backend, BaseModel()
+        return backend, NoSettings()
     return backend, settings
 
 

@@ -140,8 +140,12 @@ def parse_override(text: str) -> tuple[Path_, Any]:
     return tuple(parts), value
 
 
-def apply_overrides(doc: Document, overrides: list[str]) -> Document:
-    """Apply ``--set`` overrides in order; a path whose parent does not exist is an error."""
+def apply_overrides(doc: Document, overrides: list[str], creatable: frozenset[str] = frozenset()) -> Document:
+    """Apply ``--set`` overrides in order; a path whose parent does not exist is an error.
+
+    Mappings named in ``creatable`` (optional sections such as a state's ``params``) are
+    created when missing, so an override need not know whether the file spelled them out.
+    """
     problems: list[Problem] = []
     for n, text in enumerate(overrides, start=1):
         label = f"--set #{n}"
@@ -155,6 +159,8 @@ def apply_overrides(doc: Document, overrides: list[str]) -> Document:
         for i, part in enumerate(path[:-1]):
             if isinstance(parent, dict) and part in parent and isinstance(parent[part], (dict, list)):
                 parent = parent[part]
+            elif isinstance(parent, dict) and part not in parent and part in creatable:
+                parent = parent.setdefault(part, {})
             elif isinstance(parent, list) and isinstance(part, int) and 0 <= part < len(parent):
                 parent = parent[part]
             else:
