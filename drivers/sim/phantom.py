@@ -130,16 +130,17 @@ class TissueVolume:
 
     def lookup(self, points_mm: np.ndarray) -> np.ndarray:
         """Nearest-voxel tissue code at each point (..., 3); AIR outside the grid."""
-        p = np.asarray(points_mm)
-        idx = np.rint((p - self.origin_mm) / self.spacing_mm).astype(np.intp)
+        p = np.asarray(points_mm, dtype=np.float32)
         nx, ny, nz = self.labels.shape
-        ok = (
-            (idx[..., 0] >= 0) & (idx[..., 0] < nx) & (idx[..., 1] >= 0) & (idx[..., 1] < ny)
-            & (idx[..., 2] >= 0) & (idx[..., 2] < nz)
-        )
-        flat = (idx[..., 0] * ny + idx[..., 1]) * nz + idx[..., 2]
-        out = self.labels.reshape(-1)[np.where(ok, flat, 0)]
-        return np.where(ok, out, np.uint8(Tissue.AIR)).astype(np.uint8)
+        f = (p - self.origin_mm.astype(np.float32)) * np.float32(1.0 / self.spacing_mm) + np.float32(0.5)
+        i = f.astype(np.int32)  # truncation: the grid's outer voxels (air margin) absorb (-1, 0)
+        ix, iy, iz = i[..., 0], i[..., 1], i[..., 2]
+        ok = (ix.view(np.uint32) < nx) & (iy.view(np.uint32) < ny) & (iz.view(np.uint32) < nz)
+        flat = (ix * ny + iy) * nz + iz
+        flat[~ok] = 0
+        out = self.labels.reshape(-1)[flat]
+        out[~ok] = Tissue.AIR
+        return out
 
 
 @dataclass(slots=True)

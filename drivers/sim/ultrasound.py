@@ -146,6 +146,8 @@ class UsStages:
 
 
 _TILE = (149, 151, 157)  # co-prime sides: the scatterer pattern repeats only every ~75 mm
+_TILE_ARR = np.array(_TILE, dtype=np.int32)
+_OFFSET = 8192.0  # keeps lattice indices positive (so truncation is floor) within float32 precision
 _TEX_TILE = 40
 _TEX_LATTICE_MM = 3.0
 
@@ -271,9 +273,10 @@ class UltrasoundSim:
         att_db = np.cumsum(alpha, axis=0, dtype=np.float32) * self._att_per_row
         amp = trans * np.exp(np.float32(np.log(10) / 20) * (self._tgc_db - att_db))
         # speckle: the scatterer field at the undeformed tissue positions
-        q = np.floor(pts / np.float32(p.speckle_lattice_mm)).astype(np.int64)
+        q = (pts * np.float32(1.0 / p.speckle_lattice_mm) + np.float32(_OFFSET)).astype(np.int32)
+        q %= _TILE_ARR
         a, b, c = _TILE
-        flat = ((q[..., 0] % a) * b + (q[..., 1] % b)) * c + (q[..., 2] % c)
+        flat = (q[..., 0] * b + q[..., 1]) * c + q[..., 2]
         scat = self._scatter[flat]
         if p.texture > 0:
             mu = mu * self._texture(pts)
@@ -298,7 +301,7 @@ class UltrasoundSim:
 
     def _texture(self, pts: np.ndarray) -> np.ndarray:
         """Smooth multiplicative echogenicity variation fixed to the tissue (a coarse periodic field)."""
-        q = np.floor(pts / np.float32(_TEX_LATTICE_MM)).astype(np.int64) % _TEX_TILE
+        q = (pts * np.float32(1.0 / _TEX_LATTICE_MM) + np.float32(_OFFSET)).astype(np.int32) % _TEX_TILE
         flat = (q[..., 0] * _TEX_TILE + q[..., 1]) * _TEX_TILE + q[..., 2]
         return self._tex[flat]
 
