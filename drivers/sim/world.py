@@ -119,7 +119,7 @@ class SimWorld:
         """HV label (``HVLabel`` values, 0 = none) at base-frame points, nearest CT voxel."""
         image = self.phantom.hv_label_image()
         p_ct = np.atleast_2d(self.base_to_ct(points_base))
-        ijk = np.rint(apply(invert(image_T_physical_from_index(image)), p_ct)).astype(np.intp)
+        ijk = np.rint(apply(np.linalg.inv(image_T_physical_from_index(image)), p_ct)).astype(np.intp)  # not rigid: scaled
         arr = sitk.GetArrayViewFromImage(image)  # (k, j, i)
         size = np.asarray(image.GetSize())
         ok = np.all((ijk >= 0) & (ijk < size), axis=1)

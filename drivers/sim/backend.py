@@ -1,0 +1,374 @@
+"""The ``sim`` backend: the digital twin's rig (robot, camera, probe, clock, calibration, truth).
+
+:func:`make_sim_rig` builds one trial from :class:`SimSettings` (the mission's ``drivers:``
+settings): the seeded phantom, its placement on the table, the true tool offsets behind the
+calibrated ones, and the drivers on a virtual clock. The drivers render what the TRUE tools
+see (calibration error and repeatability included) and report the CALIBRATED geometry, so
+the pipeline never gets perfect geometry. Everything is deterministic from the seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from liverfsm.backend import Backend, Resources, RunOptions
+from liverfsm.cancel import CancelScope
+from liverfsm.clock import VirtualClock
+from liverfsm.drivers.base import Calibration, ProbeTick, Rig, RgbdFrame, UsFrame
+from liverfsm.drivers.sim.camera_render import CameraRenderer
+from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault
+from liverfsm.drivers.sim.phantom import PhantomSpec, make_phantom
+from liverfsm.drivers.sim.profiles import ProfileName, SimProfile, sim_profile
+from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot
+from liverfsm.drivers.sim.ultrasound import UltrasoundSim
+from liverfsm.drivers.sim.world import (
+    CalibrationError,
+    PlacementRanges,
+    SimWorld,
+    draw_calibration_truth,
+    draw_placement,
+)
+from liverfsm.geometry import invert, probe_down_pose
+from liverfsm.watchdog import Watchdogs
+
+# independent random streams per purpose, so adding a knob to one never shifts another
+_STREAM_PLACEMENT = 101
+_STREAM_CALIBRATION = 202
+_STREAM_ARM = 303
+_STREAM_US = 404
+_STREAM_CAMERA = 505
+
+
+class SimSettings(BaseModel):
+    """The mission's ``drivers:`` settings for the sim backend."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    profile: ProfileName = Field("bench", description="difficulty profile: ideal | bench | hard")
+    seed: int = Field(0, ge=0, description="picks the phantom, its placement, the tool errors and the noise")
+    faults: list[FaultSpec] = Field(default_factory=list, description="injected faults (or KIND@STATE strings)")
+    phantom: PhantomSpec | None = Field(None, description="phantom build; None = the default adult size")
+    start_position_mm: tuple[float, float, float] = Field(
+        (430.0, 0.0, 500.0), description="probe tip at the start, base frame, probe pointing down"
+    )
+    table_z_mm: float = Field(0.0, description="table top height in the base frame")
+    probe_frame_rate_hz: float = Field(20.0, gt=0, le=200, description="rate the probe delivers frames at")
+    probe_max_wait_s: float = Field(5.0, gt=0, description="longest a probe read waits for a new frame")
+    camera_frame_time_s: float = Field(1.0 / 30.0, ge=0, description="mission time one camera capture takes")
+    placement: PlacementRanges | None = Field(None, description="override the profile's placement ranges")
+    calibration_error: CalibrationError | None = Field(None, description="override the profile's tool errors")
+    arm: dict[str, float] = Field(default_factory=dict, description="override ArmParams fields of the profile")
+
+    @field_validator("faults", mode="before")
+    @classmethod
+    def _parse_fault_strings(cls, value: Any) -> Any:
+        if isinstance(value, list):
+            return [parse_fault(v) if isinstance(v, str) else v for v in value]
+        return value
+
+    @model_validator(mode="after")
+    def _arm_overrides_valid(self) -> SimSettings:
+        unknown = sorted(set(self.arm) - set(ArmParams.model_fields))
+        if unknown:
+            raise ValueError(f"unknown arm setting(s) {', '.join(unknown)}")
+        ArmParams.model_validate({**ArmParams().model_dump(), **self.arm})
+        return self
+
+    def resolved_profile(self) -> SimProfile:
+        """The named profile with this mission's overrides applied."""
+        p = sim_profile(self.profile)
+        updates: dict[str, Any] = {}
+        if self.placement is not None:
+            updates["placement"] = self.placement
+        if self.calibration_error is not None:
+            updates["calibration"] = self.calibration_error
+        if self.arm:
+            updates["arm"] = ArmParams.model_validate({**p.arm.model_dump(), **self.arm})
+        return p.model_copy(update=updates)
+
+
+class SimCamera:
+    """The end-effector RGB-D camera: renders from its TRUE pose, reports the CALIBRATED one."""
+
+    def __init__(
+        self,
+        renderer: CameraRenderer,
+        arm: SimArm,
+        world: SimWorld,
+        calibration: Calibration,
+        clock: VirtualClock,
+        scope: CancelScope,
+        faults: FaultSchedule,
+        frame_time_s: float,
+    ) -> None:
+        self.renderer = renderer
+        self.arm = arm
+        self.world = world
+        self.clock = clock
+        self.scope = scope
+        self.faults = faults
+        self.frame_time_s = frame_time_s
+        self._T_tcp_from_camera = calibration.T_tcp_from_camera()
+        self._T_probe_from_camera_true = invert(world.T_flange_from_probe) @ world.T_flange_from_camera
+
+    def true_pose(self) -> np.ndarray:
+        """T_base_from_camera of the real camera (truth: calibration error and repeatability)."""
+        return self.arm.true_probe_pose() @ self._T_probe_from_camera_true
+
+    def capture(self) -> RgbdFrame:
+        """One aligned colour + depth frame; ``T_base_from_camera`` from the calibrated offsets."""
+        self.scope.check()
+        self.clock.advance(self.frame_time_s)
+        now = self.clock.now()
+        no_body = self.faults.active("no_body", now) is not None
+        frame = self.renderer.render(self.true_pose(), self.world.T_base_from_phantom, t_s=now, show_body=not no_body)
+        frame.t_s = now
+        frame.T_base_from_camera = self.arm.pose() @ self._T_tcp_from_camera
+        self.scope.check()
+        return frame
+
+
+class SimProbe:
+    """The ultrasound probe: renders at the TRUE probe pose with the true contact force.
+
+    Frames are captured at ``frame_rate_hz`` on the mission clock; a read that wants a frame
+    newer than the newest lets time pass until the next capture. Every read hands the
+    watchdogs a :class:`ProbeTick`. ``frame_freeze`` stops new captures (the read waits,
+    ticking the watchdogs, and gives up after ``max_wait_s``); ``frame_dropout`` blacks the
+    image out.
+    """
+
+    def __init__(
+        self,
+        us: UltrasoundSim,
+        robot: SimRobot,
+        world: SimWorld,
+        clock: VirtualClock,
+        scope: CancelScope,
+        watchdogs: Watchdogs | None,
+        faults: FaultSchedule,
+        frame_rate_hz: float,
+        max_wait_s: float,
+    ) -> None:
+        self.us = us
+        self.robot = robot
+        self.arm = robot.arm
+        self.world = world
+        self.clock = clock
+        self.scope = scope
+        self.watchdogs = watchdogs
+        self.faults = faults
+        self.period_s = 1.0 / frame_rate_hz
+        self.max_wait_s = max_wait_s
+        self._last: UsFrame | None = None
+        self._frozen_since: float | None = None
+
+    def frame(self, newer_than_s: float | None = None) -> UsFrame:
+        """The newest frame captured after ``newer_than_s`` (mission clock), waiting if needed."""
+        self.scope.check()
+        waited = 0.0
+        while True:
+            now = self.clock.now()
+            if self.faults.active("frame_freeze", now) is None:
+                self._frozen_since = None
+                break
+            if self._frozen_since is None:
+                self._frozen_since = now
+            last = self._last
+            if last is not None and (newer_than_s is None or last.t_s > newer_than_s):
+                self._tick(now, last.t_s, last.image)
+                return last
+            stale_t = last.t_s if last is not None else self._frozen_since
+            self._tick(now, stale_t, None)
+            if waited >= self.max_wait_s:
+                raise TimeoutError(f"probe: no new frame for {waited:.1f} s (feed frozen)")
+            self.clock.advance(self.period_s)
+            waited += self.period_s
+        t_cap = np.floor(self.clock.now() / self.period_s + 1e-9) * self.period_s
+        if newer_than_s is not None and t_cap <= newer_than_s:
+            t_next = (np.floor(newer_than_s / self.period_s + 1e-9) + 1) * self.period_s
+            self.clock.advance(max(0.0, t_next - self.clock.now()))
+            t_cap = t_next
+        t_cap = float(t_cap)
+        last = self._last
+        if last is not None and last.t_s == t_cap:
+            self._tick(self.clock.now(), t_cap, last.image)
+            return last
+        image = self._render()
+        if self.faults.active("frame_dropout", self.clock.now()) is not None:
+            image = np.zeros_like(image)
+        frame = UsFrame(
+            image=image,
+            spacing_mm=tuple(float(s) for s in self.us.spacing_mm),  # type: ignore[arg-type]
+            t_s=t_cap,
+            T_base_from_probe=self.robot.tcp_pose(),
+            force_n=float(np.linalg.norm(self.robot.contact_force_n())),
+        )
+        self._last = frame
+        self._tick(self.clock.now(), t_cap, image)
+        return frame
+
+    def label_image(self) -> np.ndarray:
+        """Ground-truth labels of the plane at the probe's current true pose (evaluation only)."""
+        _, labels = self.us.render(self._T_phantom_from_probe(), self.arm.contact_force_n(), with_labels=True)
+        return labels
+
+    def _T_phantom_from_probe(self) -> np.ndarray:
+        return invert(self.world.T_base_from_phantom) @ self.arm.true_probe_pose()
+
+    def _render(self) -> np.ndarray:
+        image, _ = self.us.render(self._T_phantom_from_probe(), self.arm.contact_force_n(), with_labels=False)
+        return image
+
+    def _tick(self, now: float, frame_t_s: float, image: np.ndarray | None) -> None:
+        if self.watchdogs is not None:
+            mean = float(image.mean()) if image is not None else 0.0
+            self.watchdogs.tick(ProbeTick(now, frame_t_s, mean))
+        self.scope.check()
+
+    def close(self) -> None:
+        self._last = None
+
+
+@dataclass
+class SimRig(Rig):
+    """The sim's :class:`Rig`, also the engine's backend resources (``on_state`` = :meth:`set_active_state`)."""
+
+    faults: FaultSchedule = field(default_factory=lambda: FaultSchedule([]))
+    profile: SimProfile | None = None
+    settings: SimSettings | None = None
+
+    def set_active_state(self, name: str) -> None:
+        """The engine entered mission state ``name``: faults bound to it start their clocks."""
+        self.faults.enter(name, self.clock.now())
+        robot = self.robot
+        if isinstance(robot, SimRobot):
+            robot.arm.set_external_force(np.zeros(3))
+
+    on_state = set_active_state
+
+    def default_inputs(self) -> dict[str, Any]:
+        """The phantom's CT, HV annotation and default targets, for missions that name none."""
+        phantom = self.world.phantom
+        return {
+            "ct": phantom.ct_image(),
+            "hv_label": phantom.hv_label_image(),
+            "targets_ct_mm": phantom.default_targets_ct_mm(),
+        }
+
+    def snapshot(self) -> dict[str, Any]:
+        return {"t_s": self.clock.now(), "T_base_from_tcp": self.robot.tcp_pose().tolist()}
+
+    def restore(self, snapshot: dict[str, Any]) -> None:
+        """Put the arm back where a checkpoint left it (a resumed run starts from there)."""
+        robot = self.robot
+        if isinstance(robot, SimRobot) and "T_base_from_tcp" in snapshot:
+            robot.arm.set_pose(np.asarray(snapshot["T_base_from_tcp"], dtype=float))
+            robot.arm.advance(0.0)
+        t = float(snapshot.get("t_s", 0.0))
+        if isinstance(self.clock, VirtualClock) and t > self.clock.now():
+            self.clock.advance(t - self.clock.now())
+
+    @property
+    def world(self) -> SimWorld:
+        assert isinstance(self.truth, SimWorld)
+        return self.truth
+
+
+def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs | None) -> SimRig:
+    """Build one deterministic trial of the twin from the settings."""
+    profile = settings.resolved_profile()
+    seed = settings.seed
+    phantom = make_phantom(seed, settings.phantom)
+    T_base_from_phantom = draw_placement(
+        profile.placement, np.random.default_rng([seed, _STREAM_PLACEMENT]), settings.table_z_mm
+    )
+    us = UltrasoundSim(phantom, profile.ultrasound, seed=seed * 1000 + _STREAM_US)
+    calibration = Calibration(us_spacing_mm=tuple(float(s) for s in us.spacing_mm))
+    T_fp_cal = np.asarray(calibration.T_flange_from_probe, dtype=float)
+    T_fc_cal = np.asarray(calibration.T_flange_from_camera, dtype=float)
+    T_fp_true, T_fc_true = draw_calibration_truth(
+        profile.calibration, T_fp_cal, T_fc_cal, np.random.default_rng([seed, _STREAM_CALIBRATION])
+    )
+    world = SimWorld(phantom, T_base_from_phantom, T_fp_true, T_fc_true, settings.table_z_mm)
+    clock = VirtualClock()
+    # the commanded TCP is the calibrated tip: T_true_from_cmd = inv(T_flange_from_probe_true) @ T_flange_from_probe_cal
+    T_true_from_cmd = invert(T_fp_true) @ T_fp_cal
+    arm = SimArm(
+        world,
+        profile.arm,
+        seed * 1000 + _STREAM_ARM,
+        probe_down_pose(np.asarray(settings.start_position_mm, dtype=float)),
+        T_true_from_cmd=T_true_from_cmd,
+        table_z_mm=settings.table_z_mm,
+    )
+    robot = SimRobot(arm, clock, scope, watchdogs)
+    faults = FaultSchedule(settings.faults)
+    camera = SimCamera(
+        CameraRenderer(phantom, profile.camera, seed=seed * 1000 + _STREAM_CAMERA),
+        arm,
+        world,
+        calibration,
+        clock,
+        scope,
+        faults,
+        settings.camera_frame_time_s,
+    )
+    probe = SimProbe(
+        us, robot, world, clock, scope, watchdogs, faults, settings.probe_frame_rate_hz, settings.probe_max_wait_s
+    )
+    rig = SimRig(
+        robot=robot,
+        camera=camera,
+        probe=probe,
+        clock=clock,
+        calibration=calibration,
+        truth=world,
+        faults=faults,
+        profile=profile,
+        settings=settings,
+    )
+    if faults.robot_faults:
+        robot.fault_hook = _robot_fault_hook(arm, faults)
+    return rig
+
+
+def _robot_fault_hook(arm: SimArm, faults: FaultSchedule):  # noqa: ANN202 - a closure
+    """Per-tick injection of the robot's faults (force spike level, protective-stop latch)."""
+    state = {"spike": 0.0}
+
+    def hook(now: float) -> None:
+        spike = faults.active("force_spike", now)
+        level = spike.spike_n() if spike is not None else 0.0
+        if level != state["spike"]:
+            state["spike"] = level
+            arm.set_external_force(np.array([0.0, 0.0, level]))
+        if faults.fire_once("protective_stop", now) is not None:
+            arm.trigger_protective_stop("protective stop (injected fault)")
+
+    return hook
+
+
+class SimBackend(Backend):
+    """``drivers.backend: sim``: the digital twin; ``--seed``, ``--profile`` and ``--fault`` apply."""
+
+    Settings: ClassVar[type[BaseModel]] = SimSettings
+    description: ClassVar[str] = "digital twin: seeded phantom, simulated UR5e, D405 and B-mode probe; virtual clock"
+
+    @classmethod
+    def open(cls, settings: BaseModel, options: RunOptions, scope: CancelScope, watchdogs: Watchdogs) -> Resources:
+        assert isinstance(settings, SimSettings)
+        updates: dict[str, Any] = {}
+        if options.seed is not None:
+            updates["seed"] = options.seed
+        if options.profile is not None:
+            updates["profile"] = options.profile
+        if options.faults:
+            updates["faults"] = [*settings.faults, *(parse_fault(f) for f in options.faults)]
+        if updates:
+            settings = SimSettings.model_validate({**settings.model_dump(), **updates})
+        return make_sim_rig(settings, scope, watchdogs)  # type: ignore[return-value]
