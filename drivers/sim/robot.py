@@ -144,7 +144,7 @@ class SimArm:
     def set_pose(self, T_base_from_tcp: np.ndarray) -> None:
         """Servo the commanded TCP to this pose for the coming tick (ignored while protective-stopped)."""
         if not self.protective_stop:
-            self._cmd = T_base_from_tcp
+            self._cmd = np.array(T_base_from_tcp, dtype=float)
 
     def advance(self, dt_s: float) -> None:
         """Let ``dt_s`` pass: sensor drift and noise, contact force, protective-stop latch."""
@@ -383,7 +383,7 @@ class SimRobot:
                 z_corr, rate, _ = self._admittance(hold_force, z_corr, rate, n_win)
             T[:3, 3] = positions[k]
             T[2, 3] += z_corr
-            self._tick(T.copy(), float(speeds[k]))
+            self._tick(T, float(speeds[k]))
         if hold_force is not None and not self._stop_event.is_set():
             # as a force-mode move ends: keep correcting at the goal until a whole window's
             # mean force lies within half the band (at most HOLD_SETTLE_S)
@@ -392,7 +392,7 @@ class SimRobot:
             for _ in range(round(HOLD_SETTLE_S / self._dt)):
                 z_corr, rate, err = self._admittance(hold_force, z_corr, rate, n_win)
                 T[2, 3] = z_goal + z_corr
-                self._tick(T.copy(), abs(rate) / self._dt)
+                self._tick(T, abs(rate) / self._dt)
                 if err is not None and abs(err) < 0.5 * hold_force.tolerance_n:
                     break
         self.arm.finish_move()
@@ -425,7 +425,7 @@ class SimRobot:
             if self._stop_event.is_set():
                 break
             T[:3, 3] = p0 + arc[k] * d
-            self._tick(T.copy(), float(speeds[k]))
+            self._tick(T, float(speeds[k]))
             f = self._filtered
             if f[0] * against[0] + f[1] * against[1] + f[2] * against[2] >= force_threshold_n:
                 found = True
@@ -497,7 +497,7 @@ class SimRobot:
         g[2] += a * (f2 - g[2])
         self._force_norm = fn = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
         if self.watchdogs is not None:
-            self.watchdogs.tick(RobotTick(now, T[:3, 3].copy(), f, speed_mm_s, fn > self._in_contact_n))
+            self.watchdogs.tick(RobotTick(now, arm._cmd[:3, 3].copy(), f, speed_mm_s, fn > self._in_contact_n))
         self.scope.check()
         if arm.protective_stop:
             raise ProtectiveStop(arm.protective_stop_detail)

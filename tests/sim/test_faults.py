@@ -80,3 +80,163 @@ def test_schedule_fires_in_its_state_after_the_delay():
     s.enter("Contact", 30.0)
     assert s.fire_once("protective_stop", 30.0) is not None  # a new entry fires again
     assert not FaultSchedule([FaultSpec(kind="no_body")]).robot_faults
+
+
+# -- each fault on the rig ------------------------------------------------------------------
+
+from liverfsm.cancel import Cancelled, CancelScope, CancelToken  # noqa: E402
+from liverfsm.drivers.base import ProtectiveStop  # noqa: E402
+from liverfsm.drivers.monitors import (  # noqa: E402
+    BlackFrames,
+    BlackFramesParams,
+    ForceLimit,
+    ForceLimitParams,
+    FrameStall,
+    FrameStallParams,
+)
+from liverfsm.drivers.sim.backend import SimRig, SimSettings, make_sim_rig  # noqa: E402
+from liverfsm.drivers.sim.phantom import PhantomSpec  # noqa: E402
+from liverfsm.geometry import apply, probe_down_pose  # noqa: E402
+from liverfsm.watchdog import Watchdogs  # noqa: E402
+
+COARSE = PhantomSpec(ct_spacing_mm=2.0)
+
+
+def rig_with(faults: list[str], monitors=None, **settings) -> tuple[SimRig, Watchdogs]:
+    scope = CancelScope()
+    dogs = Watchdogs(monitors if monitors is not None else [], scope)
+    rig = make_sim_rig(SimSettings(seed=0, phantom=COARSE, faults=faults, **settings), scope, dogs)
+    return rig, dogs
+
+
+def in_contact(rig: SimRig) -> None:
+    """Probe pressed on the body over the liver, then a few frames."""
+    c = apply(rig.world.T_base_from_phantom, rig.world.phantom.confluence_mm)
+    rig.robot.move_linear(probe_down_pose(np.array([c[0], c[1], 260.0])), 50.0, 200.0)
+    rig.robot.zero_force_sensor()
+    assert rig.robot.move_until_contact(np.array([0.0, 0.0, -1.0]), 10.0, 1.0, 200.0)
+    T = rig.robot.tcp_pose()
+    T[2, 3] -= 8.0  # press in ~15 N
+    rig.robot.move_linear(T, 5.0, 100.0)
+
+
+def test_force_spike_trips_the_force_limit_only_in_its_state():
+    limit = ForceLimit("force_limit", ForceLimitParams(max_force_n=45.0))
+    rig, dogs = rig_with(["force_spike@Contact+0.5"], monitors=[limit])
+    robot = rig.robot
+    rig.set_active_state("Approach")
+    robot.zero_force_sensor()
+    robot.move_linear(probe_down_pose(robot.tcp_pose()[:3, 3] + [20.0, 0, 0]), 20.0, 100.0)
+    assert not dogs.trips
+    rig.set_active_state("Contact")
+    t_enter = rig.clock.now()
+    with pytest.raises(Cancelled) as exc:
+        robot.move_linear(probe_down_pose(robot.tcp_pose()[:3, 3] + [40.0, 0, 0]), 20.0, 100.0)
+    assert exc.value.reason.monitor == "force_limit"
+    trip = dogs.trips[0]
+    assert trip.value == pytest.approx(80.0, abs=3.0)  # the spike as the sensor reads it
+    assert t_enter + 0.5 <= trip.t_s <= t_enter + 0.5 + 0.0021  # on the first tick it fires
+    assert robot.arm.contact_force_n() == 0.0  # in the air: the body never pushed
+    # leaving the state removes it
+    rig.set_active_state("Retract")
+    rig.robot.scope.enter(CancelToken())  # the engine's fresh token for the next state
+    robot.move_linear(probe_down_pose(robot.tcp_pose()[:3, 3] + [0, 0, 10.0]), 20.0, 100.0)
+    assert np.linalg.norm(robot.contact_force_n()) < 5.0
+
+
+def test_force_spike_magnitude_is_configurable():
+    rig, dogs = rig_with(["force_spike@Contact=30"], monitors=[ForceLimit("force_limit", ForceLimitParams())])
+    rig.robot.zero_force_sensor()
+    rig.set_active_state("Contact")
+    rig.robot.settle(0.1)
+    assert not dogs.trips  # 30 N < the 45 N limit
+    assert rig.robot.contact_force_n()[2] == pytest.approx(30.0, abs=2.0)
+
+
+def test_protective_stop_fault_stops_motion_until_unlocked():
+    rig, _ = rig_with(["protective_stop@Scan+0.2"])
+    robot = rig.robot
+    rig.set_active_state("Scan")
+    start = robot.tcp_pose()
+    with pytest.raises(ProtectiveStop, match="injected"):
+        robot.move_linear(probe_down_pose(start[:3, 3] + [50.0, 0, 0]), 20.0, 100.0)
+    assert robot.safety_status().protective_stop
+    moved = robot.tcp_pose()[0, 3] - start[0, 3]
+    assert moved == pytest.approx(20.0 * 0.2 - 0.5 * 20.0**2 / 100.0, abs=0.1)  # 0.2 s into the move
+    with pytest.raises(ProtectiveStop):
+        robot.move_linear(start, 20.0, 100.0)
+    assert robot.unlock_protective_stop() and robot.safety_status().normal
+    robot.move_linear(start, 20.0, 100.0)  # once per entry: the same state does not fire again
+    np.testing.assert_allclose(robot.tcp_pose(), start)
+
+
+def test_frame_freeze_trips_the_stall_monitor_or_times_out():
+    stall = FrameStall("frame_stall", FrameStallParams(max_age_s=0.5))
+    rig, dogs = rig_with(["frame_freeze@Acquire+1"], monitors=[stall])
+    in_contact(rig)
+    rig.set_active_state("Acquire")
+    t = None
+    for _ in range(15):  # 0.75 s of frames at 20 Hz: still live
+        t = rig.probe.frame(newer_than_s=t).t_s
+    with pytest.raises(Cancelled) as exc:
+        for _ in range(100):
+            t = rig.probe.frame(newer_than_s=t).t_s
+    assert exc.value.reason.monitor == "frame_stall"
+    assert dogs.trips[0].value == pytest.approx(0.55, abs=0.06)
+    # without a stall monitor, a read gives up after the probe's max wait
+    rig2, _ = rig_with(["frame_freeze@Acquire"], probe_max_wait_s=2.0)
+    rig2.set_active_state("Acquire")
+    t0 = rig2.clock.now()
+    with pytest.raises(TimeoutError, match="frozen"):
+        rig2.probe.frame()
+    assert rig2.clock.now() - t0 == pytest.approx(2.0, abs=0.06)
+
+
+def test_frame_freeze_with_a_duration_recovers():
+    rig, _ = rig_with(["frame_freeze@Acquire=0.5"])
+    in_contact(rig)
+    first = rig.probe.frame()
+    rig.set_active_state("Acquire")
+    again = rig.probe.frame()  # frozen: the stale frame
+    assert again.t_s == first.t_s
+    fresh = rig.probe.frame(newer_than_s=first.t_s)  # waits out the freeze
+    assert fresh.t_s >= first.t_s + 0.5 and fresh.image.mean() > 20.0
+
+
+def test_frame_dropout_delivers_black_frames_and_trips_black_frames():
+    black = BlackFrames("black_frames", BlackFramesParams(min_mean_intensity=3.0, frames=5))
+    rig, dogs = rig_with(["frame_dropout@Acquire"], monitors=[black])
+    in_contact(rig)
+    good = rig.probe.frame()
+    assert good.image.mean() > 20.0
+    rig.set_active_state("Acquire")
+    t = good.t_s
+    frames = []
+    with pytest.raises(Cancelled) as exc:
+        for _ in range(20):
+            f = rig.probe.frame(newer_than_s=t)
+            frames.append(f)
+            t = f.t_s
+    assert exc.value.reason.monitor == "black_frames"
+    assert len(frames) == 4 and all(f.image.max() == 0 for f in frames)  # the 5th tripped
+
+
+def test_no_body_shows_an_empty_table():
+    rig, _ = rig_with(["no_body@Locate"])
+    robot = rig.robot
+    c = rig.world.T_base_from_phantom[:3, 3]
+    robot.move_linear(probe_down_pose(np.array([c[0], c[1], 330.0])), 50.0, 200.0)
+
+    def body_fraction(rgb: np.ndarray) -> float:
+        r, g, b = (rgb[..., k].astype(int) for k in range(3))
+        return float(np.mean((r > g + 15) & (g > b + 5)))  # orange-brown, not grey
+
+    rig.set_active_state("Approach")
+    with_body = rig.camera.capture()
+    rig.set_active_state("Locate")
+    empty = rig.camera.capture()
+    assert body_fraction(with_body.rgb) > 0.15 and body_fraction(empty.rgb) < 0.01
+    # the nearest surface is the table (330 + 111 mm below the camera), not the body's top (170 mm up)
+    d_body = np.percentile(with_body.depth_mm[with_body.depth_mm > 0], 5)
+    d_empty = np.percentile(empty.depth_mm[empty.depth_mm > 0], 5)
+    assert d_empty == pytest.approx(441.0, abs=15.0) and d_empty - d_body > 120.0
