@@ -184,14 +184,21 @@ class ServoMotion:
         return T, False
 
 
-class FlatSurface:
-    """A level body top at ``z_mm`` everywhere: the fake's surface when no phantom is placed."""
+class PlaneSurface:
+    """A flat body top ``z = z_mm + slope_x * (x - x0_mm)``: the fake's surface when no phantom is placed.
 
-    def __init__(self, z_mm: float) -> None:
+    A slope makes a force hold meaningful: a position-only move along x would lose or gain
+    depth, and so force, as the paper's bench did (21.6 N -> 14.6 N over a scan).
+    """
+
+    def __init__(self, z_mm: float, slope_x: float = 0.0, x0_mm: float = 0.0) -> None:
         self.z_mm = float(z_mm)
+        self.slope_x = float(slope_x)
+        self.x0_mm = float(x0_mm)
 
     def surface_z_mm(self, x_mm: float | np.ndarray, y_mm: float | np.ndarray) -> float | np.ndarray:
-        return np.full(np.shape(x_mm), self.z_mm) if np.ndim(x_mm) else self.z_mm
+        z = self.z_mm + self.slope_x * (np.asarray(x_mm, dtype=float) - self.x0_mm)
+        return z if np.ndim(z) else float(z)
 
 
 # ---------------------------------------------------------------- connections
@@ -260,6 +267,7 @@ class ControlScript:
         self.executing = False
         self.blocking = None
         self.watchdog_hz = None
+        self.ctl.T_flange_from_tcp = np.eye(4)  # set_tcp lasts one program, as on a UR
         self._async_progress(-1)
         self.out_i(0, RDY_FOR_CMD)
         self.ctl.log("script_started", reg_offset=self.off_i)
@@ -364,6 +372,7 @@ class ControlScript:
                 ctl.motion = ServoMotion(target, ctl.params.servo_max_speed_mm_s)
             self.mode = "servo"
         elif cmd in (15, 16):  # speed_stop, servo_stop: kill the thread, then stopl
+            ctl.log("stop_received", cmd=cmd)
             self._stop_motion_blocking(self.in_f(0) * 1000.0)
             self._done()
         elif cmd in (33, 34):  # stopl / stopj
@@ -560,7 +569,7 @@ class FakeURController:
 
     # --------------------------------------------------------------- faults
     def inject(self, fault: FaultSpec) -> None:
-        self.log("fault", kind=fault.kind, duration_s=fault.duration_s, force_n=fault.force_n)
+        self.log("fault", fault=fault.kind, duration_s=fault.duration_s, force_n=fault.force_n)
         if fault.kind == "drop":
             self.drop_connections()
             if fault.duration_s is not None:

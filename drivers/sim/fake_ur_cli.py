@@ -13,7 +13,7 @@ import ipaddress
 
 import numpy as np
 
-from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, FaultSpec, FlatSurface
+from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, FaultSpec, PlaneSurface
 from liverfsm.drivers.sim.robot import ArmParams, SimArm
 from liverfsm.geometry import probe_down_pose
 
@@ -59,7 +59,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the arm's sensor noise and repeatability")
     p.add_argument("--profile", choices=PROFILES, default="bench", help="difficulty profile of the arm physics")
     p.add_argument("--fault", type=parse_fault, action="append", default=[], help="KIND@AT_S[:DURATION_S[:FORCE_N]]")
-    p.add_argument("--surface-z-mm", type=float, default=120.0, help="height of the flat body top (no phantom)")
+    p.add_argument("--surface-z-mm", type=float, default=120.0, help="height of the body top under the start (no phantom)")
+    p.add_argument("--surface-slope", type=float, default=0.0, help="dz/dx of the body top (a tilted plane)")
     p.add_argument("--start-mm", type=float, nargs=3, default=(500.0, 0.0, 250.0), help="initial probe tip position")
     p.add_argument("--control-port", type=int, default=CONTROL_PORT, help="JSON-lines fault/status port")
 
@@ -80,7 +81,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def build_controller(args: argparse.Namespace) -> FakeURController:
     params = FakeURParams(host=args.host, faults=list(args.fault), control_port=args.control_port)
     T0 = probe_down_pose(np.asarray(args.start_mm, dtype=float))
-    arm = SimArm(FlatSurface(args.surface_z_mm), arm_params_for(args.profile), args.seed, T0)
+    arm = SimArm(PlaneSurface(args.surface_z_mm, args.surface_slope, args.start_mm[0]), arm_params_for(args.profile), args.seed, T0)
     return FakeURController(params, arm)
 
 
