@@ -54,7 +54,7 @@ def displacement_probe_mm(points_probe_mm: np.ndarray, force_n: float, params: D
     uz = u0 * w * g * h
     hw = params.footprint_half_width_mm
     out[..., 2] = uz
-    out[..., 1] = params.bulge * u0 * w * h * (y / hw) * np.exp(-0.5 * (y / (1.5 * hw)) ** 2)
+    out[..., 1] = params.bulge * u0 * w * h * (y / hw) * np.exp(-0.5 * (y / hw) ** 2)
     return out
 
 
@@ -88,7 +88,7 @@ def undeformed_plane_yz(
     bulge = np.float32(params.bulge) * u0
     # the lateral falloff barely changes under the small lateral push: evaluate it once
     g = _falloff(Y, params.footprint_half_width_mm, params.lateral_falloff_mm).astype(np.float32)
-    bell = (Y / hw) * np.exp(np.float32(-0.5) * (Y / (np.float32(1.5) * hw)) ** 2)
+    bell = (Y / hw) * np.exp(np.float32(-0.5) * (Y / hw) ** 2)
     py, pz = Y, Z
     for _ in range(iterations):
         w = np.exp(np.maximum(pz, 0) * inv_decay)

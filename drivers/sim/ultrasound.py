@@ -120,8 +120,9 @@ def ultrasound_params_for(profile: str) -> UltrasoundParams:
     if profile == "hard":
         return UltrasoundParams(
             noise_db=-30.0,
+            gain_db=3.0,
             dynamic_range_db=50.0,
-            tgc_db_per_cm_mhz=0.55,
+            tgc_db_per_cm_mhz=0.6,
             clutter=0.6,
             texture=0.12,
             banding_db=1.5,
@@ -192,7 +193,13 @@ class UltrasoundSim:
         lattice_per_px = max(1.0, params.speckle_lattice_mm / min(s_row, s_col))
         self._speckle_norm = np.float32(np.sqrt(4 * np.pi * self._sig_ax * sig_near) / (np.sqrt(np.pi) / 2))
         self._speckle_norm /= np.float32(lattice_per_px)  # duplicated lattice points add coherently
-        self._blend = np.clip(np.abs(self._z - params.focus_depth_mm) / params.focus_depth_mm, 0.0, 1.0)[:, None]
+        w = np.clip(np.abs(self._z - params.focus_depth_mm) / params.focus_depth_mm, 0.0, 1.0)
+        self._blend = w.astype(np.float32)[:, None]
+        # blending two lateral blurs changes the speckle's variance with depth; undo it per row
+        v_near, v_far = 1.0 / sig_near, 1.0 / sig_far
+        v_cross = np.sqrt(2.0) / np.sqrt(sig_near**2 + sig_far**2)
+        var = (1 - w) ** 2 * v_near + w**2 * v_far + 2 * w * (1 - w) * v_cross
+        self._row_norm = np.sqrt(v_near / var).astype(np.float32)[:, None]
         # time-gain compensation (two-way), per row
         f = params.frequency_mhz
         self._tgc_db = (2.0 * params.tgc_db_per_cm_mhz * f * self._z / 10.0).astype(np.float32)[:, None]
@@ -285,7 +292,7 @@ class UltrasoundSim:
         sig = gaussian_filter1d(sig, self._sig_ax, axis=0, truncate=2.5)
         near = gaussian_filter1d(sig, self._sig_lat[0], axis=1, truncate=2.5)
         far = gaussian_filter1d(sig, self._sig_lat[1], axis=1, truncate=2.5)
-        sig = near + (far - near) * self._blend
+        sig = (near + (far - near) * self._blend) * self._row_norm
         # coupling: weak at light force, none in uncoupled columns
         frac = np.clip((force_n - p.contact_force_n) / max(p.full_coupling_force_n - p.contact_force_n, 1e-6), 0, 1)
         couple = np.float32(10.0 ** (-p.weak_coupling_db * (1.0 - frac) / 20.0))
