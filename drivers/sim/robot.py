@@ -349,7 +349,10 @@ class SimRobot:
         force norm: every ``admittance_period_ticks`` ticks the mean force of the last window
         is compared with the target, and ``gain_mm_per_n`` times the error (ignored inside a
         quarter of the band, capped at ``max_correction_mm`` from the commanded path) is
-        spread over the next window. The corrections stay applied at the end of the move.
+        spread over the next window. At the goal it keeps correcting (at most
+        ``HOLD_SETTLE_S``) until a window's mean force lies within half the band, so a move to
+        the pose the TCP already has presses to the target force where it stands. The
+        corrections stay applied after the move (``tcp_pose`` reports them).
         """
         T_goal = _checked_pose(T_base_from_tcp)
         self._check_motion(speed_mm_s, accel_mm_s2)
