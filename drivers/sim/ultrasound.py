@@ -77,6 +77,7 @@ class UltrasoundParams(BaseModel):
     psf_lateral_far_mm: float = Field(1.8, gt=0, description="lateral PSF sigma far from the focus")
     focus_depth_mm: float = Field(60.0, gt=0)
     speckle_lattice_mm: float = Field(0.5, gt=0, description="scatterer field lattice (speckle grain)")
+    display_smoothing_px: float = Field(0.7, ge=0, description="the scanner's post-log smoothing (sigma, pixels)")
     noise_db: float = Field(-40.0, description="electronic noise relative to liver echo")
     clutter: float = Field(0.0, ge=0, description="near-field reverberation haze (relative to liver)")
     clutter_depth_mm: float = Field(8.0, gt=0)
@@ -302,6 +303,8 @@ class UltrasoundSim:
         # log compression into the display window
         dr = p.dynamic_range_db
         level = 20.0 * np.log10(env + np.float32(1e-6)) + np.float32(self._gain_db)
+        if p.display_smoothing_px > 0:
+            level = gaussian_filter(level, p.display_smoothing_px, truncate=2.0)
         img = (level / dr + np.float32(p.liver_grey)) * np.float32(255.0)
         image = np.clip(img, 0, 255).astype(np.uint8)
         return UsStages(image, env, labels, trans, coupled, True)

@@ -1,0 +1,76 @@
+"""Median (and p90) time per simulated B-mode frame at the default size, one thread.
+
+Run: ``python benchmarks/sim_frame.py [--frames 200] [--profile bench]``. Poses are drawn at
+random on the body's top (x, y within the central region, random yaw within 10 degrees,
+10 mm into the surface, 5-25 N). Also prints the camera's time per RGB-D frame.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from liverfsm.drivers.base import Calibration  # noqa: E402
+from liverfsm.drivers.sim.camera_render import CameraRenderer, camera_params_for  # noqa: E402
+from liverfsm.drivers.sim.phantom import make_phantom  # noqa: E402
+from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for  # noqa: E402
+from liverfsm.geometry import make_T, probe_down_pose  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--profile", default="bench")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+
+    t0 = time.perf_counter()
+    phantom = make_phantom(args.seed)
+    t_phantom = time.perf_counter() - t0
+    sim = UltrasoundSim(phantom, ultrasound_params_for(args.profile), seed=args.seed)
+    rng = np.random.default_rng(args.seed)
+    poses = []
+    for _ in range(args.frames):
+        x, y = rng.uniform(-80, 60), rng.uniform(-70, 70)
+        top = float(phantom.surface_z_mm(np.array(x), np.array(y)))
+        poses.append((probe_down_pose(np.array([x, y, top - 10.0]), rng.uniform(-0.17, 0.17)), rng.uniform(5, 25)))
+    for T, f in poses[:5]:
+        sim.render(T, f)
+    times, cpu = [], []
+    for T, f in poses:
+        t, c = time.perf_counter(), time.process_time()
+        sim.render(T, f)
+        times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    ms = np.asarray(times) * 1e3
+    rows, cols = sim.shape
+    print(f"phantom build (seed {args.seed}, {phantom.spec.ct_spacing_mm} mm): {t_phantom:.2f} s")
+    print(
+        f"ultrasound {rows}x{cols} ({args.profile}): median {np.median(ms):.2f} ms, "
+        f"p90 {np.percentile(ms, 90):.2f} ms over {len(ms)} frames (CPU time median {np.median(cpu) * 1e3:.2f} ms)"
+    )
+    print(f"load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+    cam = CameraRenderer(phantom, camera_params_for(args.profile), seed=args.seed)
+    T_bp = make_T(translation=np.array([480.0, 0.0, 0.0]))
+    T_tc = Calibration().T_tcp_from_camera()
+    cam_times = []
+    for i in range(30):
+        T_bc = probe_down_pose(np.array([480.0 + rng.uniform(-60, 60), rng.uniform(-60, 60), 400.0])) @ T_tc
+        t = time.perf_counter()
+        cam.render(T_bc, T_bp, t_s=0.1 * i)
+        cam_times.append(time.perf_counter() - t)
+    cms = np.asarray(cam_times[3:]) * 1e3
+    p = cam.params
+    print(f"camera {p.width}x{p.height}: median {np.median(cms):.1f} ms, p90 {np.percentile(cms, 90):.1f} ms")
+
+
+if __name__ == "__main__":
+    main()
