@@ -46,7 +46,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     us = blobs((300, 160), 6, 12, rng)
     ct = blobs((300, 160), 6, 12, rng)
-    matcher = OmiaMatcher(ct, us.shape)
+    matcher = OmiaMatcher(ct, us.shape, max_shift_px=20)
     us_1mm = resample_mask(us, (0.5, 0.5), 1.0)
     ct_axial = blobs((230, 270), 12, 7, rng)
     axial_matcher = OmiaMatcher(ct_axial, us_1mm.shape)

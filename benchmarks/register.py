@@ -206,11 +206,34 @@ def load_source(source: str, seed: int = 0) -> Source:
     return Source(label, conf, conf + [0.0, 0.0, 80.0], np.eye(3), None, "tubes")
 
 
+def variants() -> dict[str, RegistrationSettings]:
+    """The two presets and the ablations that chose the best one."""
+    best = best_settings()
+    return {
+        "paper": paper_settings(),
+        "best": best,
+        # ablations of the best method
+        "best_centroid_init": best.model_copy(update={"global_search": False, "yaw_starts_deg": [0.0]}),
+        "best_one_yaw": best.model_copy(update={"yaw_starts_deg": [0.0], "refine_starts": 1}),
+        "best_forward_only": best.model_copy(update={"symmetric": False}),
+        # intensity alternatives: smoothed masks, mean squares, a (4, 2, 1) pyramid, linear interpolation
+        "intensity_ms_pyramid": RegistrationSettings(
+            method="intensity", image="smoothed", smoothing_sigma_mm=2.0, metric="mean_squares", sampling="random",
+            sampling_fraction=0.05, interpolator="linear", iterations=100, shrink_factors=[4, 2, 1],
+            smoothing_sigmas_vox=[2.0, 1.0, 0.0],
+        ),
+        "intensity_mi_pyramid_yaw": paper_settings().model_copy(update={
+            "sampling": "random", "sampling_fraction": 0.05, "iterations": 100, "shrink_factors": [4, 2, 1],
+            "smoothing_sigmas_vox": [2.0, 1.0, 0.0], "yaw_starts_deg": [-10.0, 0.0, 10.0],
+        }),
+    }
+
+
 def run(trials: int, methods: list[str], seed: int, source: str, noise: bool) -> dict:
     src = load_source(source)
     origin = src.name
     h_ct = hv_volume_from_labels(src.label)
-    presets: dict[str, RegistrationSettings] = {"paper": paper_settings(), "best": best_settings()}
+    presets = variants()
     out: dict = {"source": origin, "trials": trials, "seed": seed, "noise": noise, "methods": {}}
     rows: dict[str, list[dict]] = {m: [] for m in methods}
     for t in range(trials):
@@ -258,7 +281,7 @@ def run(trials: int, methods: list[str], seed: int, source: str, noise: bool) ->
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=10)
-    ap.add_argument("--methods", default="paper,best")
+    ap.add_argument("--methods", default="paper,best", help=f"comma-separated, from: {','.join(variants())}")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--source", choices=["auto", "phantom", "tubes"], default="auto")
     ap.add_argument("--no-noise", action="store_true")

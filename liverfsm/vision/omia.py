@@ -75,33 +75,65 @@ class OmiaMatcher:
     """OMIA of many US masks against one CT reference, reusing the reference's spectrum.
 
     A slice-matching sweep scores n frames against the same CT mask; caching the CT FFT
-    halves the work per frame.
+    halves the work per frame. With ``max_shift_px`` given here, the correlation is circular
+    on a grid just large enough that no shift within the bound aliases (about 3x fewer FFT
+    points for same-size masks), and every match is bounded by it.
     """
 
-    def __init__(self, ct_mask: np.ndarray, us_shape: tuple[int, int]) -> None:
+    def __init__(self, ct_mask: np.ndarray, us_shape: tuple[int, int], max_shift_px: int | None = None) -> None:
         self.ct = np.asarray(ct_mask) != 0
         self.us_shape = (int(us_shape[0]), int(us_shape[1]))
         self.n_ct = int(self.ct.sum())
-        full = (self.ct.shape[0] + self.us_shape[0] - 1, self.ct.shape[1] + self.us_shape[1] - 1)
-        self.full_shape = full
-        self.fft_shape = tuple(scipy.fft.next_fast_len(n, real=True) for n in full)
-        self.ct_spectrum = scipy.fft.rfft2(self.ct.astype(np.float64), s=self.fft_shape, workers=1)
+        self.max_shift_px = None if max_shift_px is None else int(max_shift_px)
+        H, W = self.ct.shape
+        h, w = self.us_shape
+        self.offset = ((H - h) // 2, (W - w) // 2)
+        if self.max_shift_px is None:
+            self.full_shape = (H + h - 1, W + w - 1)
+            self.fft_shape = tuple(scipy.fft.next_fast_len(n, real=True) for n in self.full_shape)
+            self.ct_spectrum = scipy.fft.rfft2(self.ct.astype(np.float64), s=self.fft_shape, workers=1)
+        else:
+            m = self.max_shift_px
+            need = [max(n_us + off + m, n_ct - off + m, n_ct, n_us) for n_us, n_ct, off in zip((h, w), (H, W), self.offset)]
+            self.fft_shape = tuple(scipy.fft.next_fast_len(n, real=True) for n in need)
+            self.ct_spectrum = scipy.fft.rfft2(self.ct.astype(np.float64), s=self.fft_shape, workers=1)
 
     def correlation(self, us_mask: np.ndarray) -> np.ndarray:
-        """Full cross-correlation counts, shape (H + h - 1, W + w - 1), exact integers."""
-        us = np.asarray(us_mask) != 0
-        if us.shape != self.us_shape:
-            raise ValueError(f"US mask shape {us.shape} differs from the matcher's {self.us_shape}")
+        """Full cross-correlation counts, shape (H + h - 1, W + w - 1), exact integers (unbounded matcher)."""
+        if self.max_shift_px is not None:
+            raise ValueError("a bounded matcher computes only the shifts within its bound")
+        us = self._checked(us_mask)
         spec = scipy.fft.rfft2(us[::-1, ::-1].astype(np.float64), s=self.fft_shape, workers=1)
         full = scipy.fft.irfft2(self.ct_spectrum * spec, s=self.fft_shape, workers=1)
         return np.rint(full[: self.full_shape[0], : self.full_shape[1]]).astype(np.int64)
 
-    def match(self, us_mask: np.ndarray, max_shift_px: int | None = None, normalised: bool = False) -> OmiaResult:
+    def _checked(self, us_mask: np.ndarray) -> np.ndarray:
         us = np.asarray(us_mask) != 0
+        if us.shape != self.us_shape:
+            raise ValueError(f"US mask shape {us.shape} differs from the matcher's {self.us_shape}")
+        return us
+
+    def _bounded(self, us: np.ndarray, m: int) -> tuple[int, tuple[int, int]]:
+        # circular correlation: c[s] = sum_r Y[r] * Ỹ[(r + s) mod N], alias-free for |d| <= bound
+        spec = np.conj(scipy.fft.rfft2(us.astype(np.float64), s=self.fft_shape, workers=1))
+        circ = scipy.fft.irfft2(self.ct_spectrum * spec, s=self.fft_shape, workers=1)
+        d = np.arange(-m, m + 1)
+        rows = (self.offset[0] + d) % self.fft_shape[0]
+        cols = (self.offset[1] + d) % self.fft_shape[1]
+        window = np.rint(circ[np.ix_(rows, cols)]).astype(np.int64)
+        u, v = np.unravel_index(int(np.argmax(window)), window.shape)
+        return int(window[u, v]), (int(d[u]), int(d[v]))
+
+    def match(self, us_mask: np.ndarray, max_shift_px: int | None = None, normalised: bool = False) -> OmiaResult:
+        us = self._checked(us_mask)
         n_us = int(us.sum())
         if n_us == 0 or self.n_ct == 0:
             return OmiaResult(omia=0, shift_px=(0, 0), score=0.0, n_us=n_us, n_ct=self.n_ct)
-        best, shift = _best(self.correlation(us), self.us_shape, self.ct.shape, max_shift_px)
+        if self.max_shift_px is not None:
+            m = self.max_shift_px if max_shift_px is None else min(int(max_shift_px), self.max_shift_px)
+            best, shift = self._bounded(us, m)
+        else:
+            best, shift = _best(self.correlation(us), self.us_shape, self.ct.shape, max_shift_px)
         score = best / np.sqrt(n_us * self.n_ct) if normalised else float(best)
         return OmiaResult(omia=best, shift_px=shift, score=float(score), n_us=n_us, n_ct=self.n_ct)
 
@@ -110,7 +142,7 @@ def omia_match(
     us_mask: np.ndarray, ct_mask: np.ndarray, max_shift_px: int | None = None, normalised: bool = False
 ) -> OmiaResult:
     """OMIA with the best shift and the (optionally normalised) score."""
-    return OmiaMatcher(ct_mask, np.shape(us_mask)).match(us_mask, max_shift_px, normalised)
+    return OmiaMatcher(ct_mask, np.shape(us_mask), max_shift_px).match(us_mask, max_shift_px, normalised)
 
 
 def omia(

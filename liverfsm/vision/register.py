@@ -74,6 +74,7 @@ class RegistrationSettings(BaseModel):
     max_points: int = Field(2000, description="vessel points used by the chamfer refinement")
     refine_starts: int = Field(2, ge=1, description="best coarse starts that get the chamfer refinement")
     max_evaluations: int = Field(400, description="cost evaluations per refinement stage")
+    symmetric: bool = Field(True, description="add the reverse term: CT vessel inside the FOV must be seen in US")
     robust_mm: float = Field(4.0, description="chamfer distances are capped here (outliers, partial view)")
     quality_tolerance_mm: float = Field(2.0, description="a US vessel voxel 'fits' within this of CT vessel")
     seed: int = 0
@@ -311,6 +312,7 @@ class _Chamfer:
 
     def __init__(self, h_us: sitk.Image, h_ct: sitk.Image, s: RegistrationSettings, rng: np.random.Generator) -> None:
         self.cap = s.robust_mm
+        self.symmetric = s.symmetric
         us_small = _downsampled_mask(h_us, s.spacing_mm)
         us_pts = _voxel_points(us_small)
         ct_pts = _voxel_points(h_ct)
@@ -346,6 +348,8 @@ class _Chamfer:
 
     def cost(self, T_ct_from_base: np.ndarray) -> float:
         f = self.forward(T_ct_from_base)
+        if not self.symmetric:
+            return float(np.mean(f**2))
         r = self.reverse(T_ct_from_base)
         # an empty FOV must not look perfect: count missing reverse points as capped
         r_mean = float(np.mean(r**2)) if r.size else self.cap**2

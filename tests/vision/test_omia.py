@@ -57,10 +57,18 @@ def test_bounded_shift_equals_brute_force(seed: int) -> None:
     rng = np.random.default_rng(100 + seed)
     ct = rng.random((12, 10)) < 0.3
     us = rng.random((8, 10)) < 0.3
-    result = omia_match(us, ct, max_shift_px=2)
-    best, argmaxes = brute_force_bounded(us, ct, 2)
-    assert result.omia == best
-    assert result.shift_px in argmaxes
+    for m in (0, 2, 5):
+        best, argmaxes = brute_force_bounded(us, ct, m)
+        bounded = omia_match(us, ct, max_shift_px=m)  # circular FFT on the alias-free grid
+        assert bounded.omia == best
+        assert bounded.shift_px in argmaxes
+        windowed = OmiaMatcher(ct, us.shape).match(us, max_shift_px=m)  # window of the full correlation
+        assert windowed.omia == best
+        assert windowed.shift_px in argmaxes
+    # a US mask larger than the CT reference along one axis
+    big = rng.random((15, 6)) < 0.3
+    best, argmaxes = brute_force_bounded(big, ct, 3)
+    assert omia_match(big, ct, max_shift_px=3).omia == best
 
 
 def test_shift_is_recovered_and_normalised_score() -> None:
@@ -85,6 +93,8 @@ def test_matcher_rejects_other_shapes() -> None:
     matcher = OmiaMatcher(np.ones((6, 6), dtype=bool), (3, 3))
     with pytest.raises(ValueError):
         matcher.match(np.ones((4, 3), dtype=bool))
+    with pytest.raises(ValueError):
+        OmiaMatcher(np.ones((6, 6), dtype=bool), (3, 3), max_shift_px=1).correlation(np.ones((3, 3), dtype=bool))
 
 
 def test_resample_mask_half_to_one_mm() -> None:
