@@ -81,7 +81,7 @@ class ForceHold(BaseModel):
 
     target_n: float = Field(20.0, gt=0, description="contact force to hold")
     tolerance_n: float = Field(1.0, gt=0, description="band half-width before correcting")
-    gain_mm_per_n: float = Field(0.2, gt=0, description="admittance: depth change per newton of error, per tick")
+    gain_mm_per_n: float = Field(0.08, gt=0, description="admittance: depth change per newton of error, per controller update")
     max_correction_mm: float = Field(15.0, gt=0, description="largest depth change from the commanded path")
 
 
@@ -122,6 +122,9 @@ class Robot(Protocol):
 
     def stop(self) -> None:
         """Decelerate and hold position now."""
+
+    def settle(self, seconds: float) -> None:
+        """Hold still for ``seconds`` of mission time (watchdogs and cancellation stay live)."""
 
     def safety_status(self) -> SafetyStatus: ...
 

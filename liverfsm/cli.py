@@ -117,6 +117,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     )
     print(f"running {mission.name} -> {run_dir}", flush=True)
     result = engine.run()
+    if result.exit_code == EXIT_BAD_INPUT and result.reason:
+        print(result.reason, file=sys.stderr)
+        return EXIT_BAD_INPUT
     reason = f" ({result.reason})" if result.reason else ""
     print(f"{result.outcome}: final state {result.final_state}{reason}; see {run_dir}/summary.json")
     return result.exit_code

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable
 
@@ -49,8 +50,9 @@ class Context:
         self.recorder = recorder
         self.resources = resources
         self._values: dict[str, Any] = dict(values or {})
-        self._writable: set[str] | None = None  # None: anything (the engine, loading inputs)
-        self._state: str | None = None
+        # Who runs and what it may write, per thread: the engine binds each state's worker, so
+        # an abandoned worker finishing late cannot unbind (or write for) the next state.
+        self._binding = threading.local()
 
     # -- values -----------------------------------------------------------------------------
     def get(self, key: str, default: Any = _MISSING) -> Any:
@@ -70,8 +72,10 @@ class Context:
         return sorted(self._values)
 
     def set(self, key: str, value: Any) -> None:
-        if self._writable is not None and key not in self._writable:
-            raise ContextError(f"state {self._state!r} wrote {key!r} but declares writes {sorted(self._writable)}")
+        self.scope.check()  # a cancelled (or abandoned) state writes nothing more
+        writable = getattr(self._binding, "writable", None)
+        if writable is not None and key not in writable:
+            raise ContextError(f"state {self.state_name!r} wrote {key!r} but declares writes {sorted(writable)}")
         check_storable(value, key)
         self._values[key] = value
 
@@ -85,16 +89,22 @@ class Context:
 
     def log(self, message: str, level: str = "INFO") -> None:
         if self.recorder is not None:
-            self.recorder.log_text(message, level=level, state=self._state)
+            self.recorder.log_text(message, level=level, state=self.state_name)
 
     @property
     def state_name(self) -> str | None:
-        return self._state
+        return getattr(self._binding, "state", None)
 
-    def bind(self, state: str | None, writes: Iterable[str] | None) -> None:
-        """Engine only: who is running and what it may write."""
-        self._state = state
-        self._writable = set(writes) if writes is not None else None
+    @property
+    def attempt(self) -> int:
+        """1 on a state's first try, 2 on its first retry, ... (a retry may try another start)."""
+        return getattr(self._binding, "attempt", 0)
+
+    def bind(self, state: str | None, writes: Iterable[str] | None, attempt: int = 0) -> None:
+        """Engine only: bind the calling thread to a state, its attempt and its declared writes."""
+        self._binding.state = state
+        self._binding.writable = set(writes) if writes is not None else None
+        self._binding.attempt = attempt
 
 
 def check_storable(value: Any, where: str = "value") -> None:

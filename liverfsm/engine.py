@@ -104,6 +104,7 @@ class Engine:
         self._in_safe_state = False
         self._awaiting_operator = False
         self._abort: CancelReason | None = None
+        self._input_keys: set[str] = set()
         self._model = _Model()
         self.machine = Machine(
             model=self._model,
@@ -131,7 +132,11 @@ class Engine:
                 return self._finish("aborted", None, f"backend: {exc}", EXIT_BAD_INPUT, wall0)
             self.recorder.set_clock(resources.clock.now)
             ctx = Context(resources.clock, self.scope, self.recorder, resources)
-            start = self._prepare(ctx, resources)
+            try:
+                start = self._prepare(ctx, resources)
+            except BadInput as exc:
+                self.recorder.event("bad_input", error=str(exc))
+                return self._finish("aborted", None, str(exc), EXIT_BAD_INPUT, wall0)
             return self._loop(ctx, resources, start, wall0)
         except BaseException as exc:  # never leave files unfinished
             self.recorder.event("error", where="engine", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
@@ -148,8 +153,14 @@ class Engine:
     # -- setup ------------------------------------------------------------------------------
     def _prepare(self, ctx: Context, resources: Resources) -> str:
         defaults = resources.default_inputs()
+        loaded: dict[str, Any] = {}
+        self._input_keys = set(self.mission.inputs) | set(defaults)
         for key, (cls, spec) in self.mission.inputs.items():
-            ctx.set(key, cls.load(spec, self.mission.base_dir, resources))
+            try:
+                loaded[key] = cls.load(spec, self.mission.base_dir, resources, loaded)
+            except (ValueError, OSError, RuntimeError) as exc:
+                raise BadInput(self.mission.document.problem(("inputs", key), str(exc)).format()) from None
+            ctx.set(key, loaded[key])
         for key, value in defaults.items():
             if key not in ctx:
                 ctx.set(key, value)
@@ -268,7 +279,7 @@ class Engine:
 
         def work() -> None:
             self.scope.bind_thread(token)
-            ctx.bind(name, rs.plugin.writes)
+            ctx.bind(name, rs.plugin.writes, attempt)
             try:
                 box["outcome"] = instance.run(ctx)
             except Cancelled as exc:
@@ -352,7 +363,8 @@ class Engine:
     # -- checkpoints, watchdogs, signals ----------------------------------------------------
     def _checkpoint(self, ctx: Context, resources: Resources, completed: str, outcome: str, nxt: str) -> None:
         folder = self.run_dir / CHECKPOINT_DIR
-        save_values(ctx.values(), folder)
+        # inputs are reloaded on resume; only what the states made is saved
+        save_values({k: v for k, v in ctx.values().items() if k not in self._input_keys}, folder)
         point = Checkpoint(completed=completed, outcome=outcome, next_state=nxt, t_s=resources.clock.now(), snapshot=resources.snapshot())
         tmp = folder / "state.json.tmp"
         tmp.write_text(point.model_dump_json(indent=1))
@@ -392,6 +404,10 @@ class Engine:
         self.recorder.event("run_finished", outcome=outcome, final_state=final_state, reason=reason, exit_code=code)
         self.recorder.write_summary()
         return RunResult(outcome=outcome, final_state=final_state, exit_code=code, run_dir=str(self.run_dir), reason=reason)
+
+
+class BadInput(Exception):
+    """An input that failed to load (located as file:line); the run stops before anything moves."""
 
 
 class _OperatorInterrupted(Exception):

@@ -67,8 +67,13 @@ class Input(ABC):
 
     @classmethod
     @abstractmethod
-    def load(cls, spec: BaseModel, base_dir: str, resources: Any) -> Any:
-        """The value put into the context under the input's name."""
+    def load(cls, spec: BaseModel, base_dir: str, resources: Any, loaded: dict[str, Any]) -> Any:
+        """The value put into the context under the input's name.
+
+        ``loaded`` holds the inputs loaded before this one (mission order), for checks that
+        span inputs (targets inside the CT). Raise ValueError for bad input: the run stops
+        with exit status 2 before anything moves.
+        """
 
 
 T = TypeVar("T")

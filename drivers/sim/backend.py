@@ -257,7 +257,7 @@ class SimRig(Rig):
         return {
             "ct": phantom.ct_image(),
             "hv_label": phantom.hv_label_image(),
-            "targets_ct_mm": phantom.default_targets_ct_mm(),
+            "targets": phantom.default_targets_ct_mm(),
         }
 
     def snapshot(self) -> dict[str, Any]:

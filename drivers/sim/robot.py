@@ -49,14 +49,15 @@ class ArmParams(BaseModel):
 
     Defaults are the bench (UR5e with its built-in F/T sensor on the CIRS abdomen phantom).
     The tissue law ``F = k1 d + k2 d^2`` (d = penetration along the surface normal) stiffens
-    with depth as soft tissue does and gives about 20 N at 10 mm.
+    with depth as soft tissue does and gives 20 N at 4 mm, the push the ultrasound
+    simulator's compression field applies at 20 N (deformation.surface_mm_per_n).
     """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     tick_s: float = Field(0.002, gt=0, description="control period (UR5e: 500 Hz)")
-    tissue_k1_n_per_mm: float = Field(1.0, gt=0, description="linear tissue stiffness at first touch")
-    tissue_k2_n_per_mm2: float = Field(0.1, ge=0, description="quadratic stiffening with depth")
+    tissue_k1_n_per_mm: float = Field(2.5, gt=0, description="linear tissue stiffness at first touch")
+    tissue_k2_n_per_mm2: float = Field(0.625, ge=0, description="quadratic stiffening with depth")
     table_stiffness_n_per_mm: float = Field(500.0, gt=0, description="the table: very stiff")
     force_noise_n: float = Field(0.4, ge=0, description="white noise of each force axis per sample (std)")
     torque_noise_nmm: float = Field(15.0, ge=0, description="white noise of each torque axis per sample (std)")

@@ -108,7 +108,7 @@ def test_monitor_trip_cancels_the_scope_only_when_armed():
 
 
 def test_disarmed_trip_lets_the_retract_finish():
-    arm = SimArm(Slab(top_mm=100.0), ArmParams(), 0, probe_down_pose(np.array([0.0, 0, 85.0])))
+    arm = SimArm(Slab(top_mm=100.0), ArmParams(), 0, probe_down_pose(np.array([0.0, 0, 90.0])))
     clock, scope = VirtualClock(), CancelScope()
     rec = ArmRecorder(arm)
     dogs = Watchdogs([rec, ForceLimit("force_limit", ForceLimitParams(max_force_n=10.0))], scope)

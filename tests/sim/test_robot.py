@@ -73,7 +73,7 @@ def test_linear_profile_keeps_orientation_and_ends_on_goal():
 def test_force_rises_monotonically_and_faster_than_linear():
     params = ArmParams()
     arm = SimArm(Slab(top_mm=100.0), params, 0, pose_at(0, 0, 120))
-    depths = np.linspace(0.0, 20.0, 41)
+    depths = np.linspace(0.0, 12.0, 25)  # up to 120 N, below the 150 N protective stop
     forces = []
     for d in depths:
         arm.set_pose(pose_at(0, 0, 100.0 - d))
@@ -85,9 +85,9 @@ def test_force_rises_monotonically_and_faster_than_linear():
     assert np.all(np.diff(forces) > 0)
     assert np.all(np.diff(forces, 2) > 0)  # stiffens with depth
     f_at = dict(zip(np.round(depths, 1), forces))
-    assert 20.0 <= f_at[10.0] <= 21.0  # ~20 N at 10 mm
-    assert f_at[8.0] < 20.0 < f_at[12.0]
-    assert tissue_force_n(10.0, params) == pytest.approx(f_at[10.0])
+    assert f_at[4.0] == pytest.approx(20.0)  # 20 N at 4 mm, the US compression push at 20 N
+    assert f_at[3.5] < 20.0 < f_at[4.5]
+    assert tissue_force_n(4.0, params) == pytest.approx(f_at[4.0])
     # the raw sensor reads the force plus bias and noise, pressing down reads +z
     assert arm.wrench()[2] == pytest.approx(forces[-1] + arm._bias[2], abs=6 * params.force_noise_n + 0.1)
 

@@ -1,0 +1,116 @@
+"""Acquire: sweep n frames over L along inferior-superior and stack the full-vessel masks into
+H_US (paper Algorithm 3).
+
+The sweep runs from one end to the other through p_branch, stop-and-shoot, holding the
+contact force. A side stops early when the probe leaves the body (the image goes dark) or,
+if asked, when the HV area collapses. The volume's geometry comes from the sweep's poses
+(slice spacing L/(n-1), origin half the image width to the side of w0), built by
+:func:`liverfsm.vision.volume.stack_masks`.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, Field, model_validator
+
+from liverfsm.context import Context
+from liverfsm.geometry import probe_down_pose
+from liverfsm.plugin import State, StateParams
+from liverfsm.states.motion import MotionParams, move_on_body, rig_of, settled_frame
+from liverfsm.vision.segment import make_segmenter
+from liverfsm.vision.volume import stack_masks
+
+
+class AcquireParams(StateParams):
+    n_frames: int = Field(64, ge=4, le=400, description="n: frames over the sweep (paper: 64)")
+    length_mm: float = Field(60.0, gt=0, le=200, description="L: sweep length along inferior-superior (paper: 60 mm)")
+    min_frames: int = Field(32, ge=2, description="fewer frames than this is 'too_few'")
+    dark_level: float = Field(8.0, ge=0, le=255, description="mean intensity below which the probe is off the body")
+    collapse_area_px: int = Field(0, ge=0, description="stop a side when the HV area falls below this after being seen (0: off)")
+    segmenter: Literal["unet", "classical"] = Field("unet", description="full-vessel model or the classical baseline")
+    motion: MotionParams = Field(default_factory=MotionParams)
+
+    @model_validator(mode="after")
+    def _min_le_n(self) -> "AcquireParams":
+        if self.min_frames > self.n_frames:
+            raise ValueError(f"min_frames ({self.min_frames}) cannot exceed n_frames ({self.n_frames})")
+        return self
+
+
+class Acquisition(BaseModel):
+    frames: int
+    planned: int
+    x_range_mm: tuple[float, float]
+    spacing_mm: float
+    stopped_early: list[str] = Field(default_factory=list)
+    mean_force_n: float
+    force_range_n: tuple[float, float]
+
+
+class Acquire(State):
+    """Sweep through p_branch, segment each frame with the full-vessel model, stack into H_US."""
+
+    Params = AcquireParams
+    outcomes = ("done", "too_few")
+    reads = ("p_branch",)
+    writes = ("h_us", "acquired_slices", "acquisition", "acquired_frames")
+    description = "sweep the HV and stack the masks into the 3D image H_US (Algorithm 3)"
+
+    def run(self, ctx: Context) -> str:
+        p: AcquireParams = self.params  # type: ignore[assignment]
+        rig = rig_of(ctx)
+        segmenter = make_segmenter(p.segmenter, "full")
+        centre = np.asarray(ctx.get("p_branch"), dtype=float)
+        xs = centre[0] + np.linspace(-p.length_mm / 2, p.length_mm / 2, p.n_frames)
+        masks: list[np.ndarray] = []
+        images: list[np.ndarray] = []
+        kept_x: list[float] = []
+        heights: list[float] = []
+        forces: list[float] = []
+        stopped: list[str] = []
+        seen_hv = False
+        for x in xs:
+            move_on_body(rig, x, centre[1], p.motion)
+            frame = settled_frame(rig, p.motion)
+            dark = float(frame.image.mean()) < p.dark_level
+            mask = segmenter.segment(frame.image)
+            area = int(mask.sum())
+            collapsed = p.collapse_area_px > 0 and seen_hv and area < p.collapse_area_px
+            if dark or collapsed:
+                if kept_x:  # the far side: stop here
+                    stopped.append(f"+x side at {x - centre[0]:+.1f} mm ({'off the body' if dark else 'HV collapsed'})")
+                    break
+                continue  # the near side: not on the body yet
+            seen_hv = seen_hv or area >= max(1, p.collapse_area_px)
+            masks.append(mask)
+            images.append(frame.image)
+            kept_x.append(float(x))
+            heights.append(float(frame.T_base_from_probe[2, 3]))
+            forces.append(frame.force_n)
+        if len(kept_x) and kept_x[0] > xs[0] + 1e-6:
+            stopped.insert(0, f"-x side at {kept_x[0] - centre[0]:+.1f} mm (off the body)")
+        ctx.set("acquired_slices", len(masks))
+        if len(masks) < p.min_frames:
+            ctx.log(f"only {len(masks)} frames on the body (need {p.min_frames})", level="WARN")
+            return "too_few"
+        z = float(np.mean(heights))
+        poses = [probe_down_pose(np.array([x, centre[1], z])) for x in kept_x]
+        h_us = stack_masks(np.stack(masks), poses, frame.spacing_mm)
+        ctx.set("h_us", h_us)
+        ctx.set("acquired_frames", np.stack(images))
+        ctx.set(
+            "acquisition",
+            Acquisition(
+                frames=len(masks),
+                planned=p.n_frames,
+                x_range_mm=(kept_x[0], kept_x[-1]),
+                spacing_mm=float(xs[1] - xs[0]),
+                stopped_early=stopped,
+                mean_force_n=float(np.mean(forces)),
+                force_range_n=(float(np.min(forces)), float(np.max(forces))),
+            ),
+        )
+        ctx.log(f"acquired {len(masks)} frames, force {np.min(forces):.1f}-{np.max(forces):.1f} N")
+        return "done"

@@ -1,0 +1,126 @@
+"""Contact: find the body with the camera and touch down at the target force (paper Sec. III-B).
+
+From the camera pose, body pixels are the orange-brown ones (HSV thresholds in OpenCV's
+0-179 hue scale, not the authors' mismatched 0-255); the largest region's centroid is the
+point to contact, deprojected from the depth aligned to colour. The probe hovers above it,
+descends until contact, then presses to the target force using a force averaged over time,
+with the sensor zeroed off the body before contact.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from liverfsm.context import Context
+from liverfsm.drivers.base import RgbdFrame
+from liverfsm.geometry import apply, probe_down_pose
+from liverfsm.plugin import State, StateParams
+from liverfsm.states.motion import ContactLost, PressParams, probe_position, rig_of, touch_down
+
+HSV = tuple[int, int, int]
+
+
+class ContactParams(StateParams):
+    camera_position_mm: tuple[float, float, float] = Field(
+        (430.0, 0.0, 500.0), description="probe-tip position for the camera view (default pose), base frame"
+    )
+    approach_speed_mm_s: float = Field(30.0, gt=0, le=250, description="free-space speed (paper: 0.03 m/s)")
+    approach_accel_mm_s2: float = Field(100.0, gt=0, le=1500, description="free-space acceleration (paper: 0.1 m/s^2)")
+    hsv_low: HSV = Field((0, 80, 30), description="lowest body colour, OpenCV HSV (hue 0-179)")
+    hsv_high: HSV = Field((25, 255, 255), description="highest body colour, OpenCV HSV (hue 0-179)")
+    min_body_px: int = Field(2000, ge=1, description="fewest body pixels that count as a body")
+    depth_window_px: int = Field(12, ge=1, le=100, description="radius around the centroid whose valid depths are averaged")
+    hover_mm: float = Field(60.0, gt=0, le=500, description="hover height above the contact point before descending")
+    press: PressParams = Field(default_factory=PressParams, description="descend until contact, then press to the force")
+
+
+class ContactPoint(BaseModel):
+    """Where the probe touched down and how hard it presses."""
+
+    body_point_mm: list[float] = Field(description="centroid of the body pixels, deprojected, base frame")
+    body_pixels: int
+    pixel_uv: tuple[float, float]
+    p0_mm: list[float] = Field(description="probe tip at the target force (the paper's p0)")
+    surface_z_mm: float = Field(description="probe-tip height at the target force")
+    force_n: float
+    press_steps: int
+
+
+def body_mask(rgb: np.ndarray, low: HSV, high: HSV) -> np.ndarray:
+    """Largest connected region of body-coloured pixels (OpenCV HSV, hue 0-179)."""
+    hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
+    mask = cv2.inRange(hsv, np.array(low, dtype=np.uint8), np.array(high, dtype=np.uint8))
+    mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((3, 3), np.uint8))
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    if n <= 1:
+        return np.zeros(mask.shape, dtype=bool)
+    biggest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    return labels == biggest
+
+
+def contact_point(frame: RgbdFrame, mask: np.ndarray, window_px: int) -> tuple[np.ndarray, tuple[float, float]]:
+    """Base-frame 3D point at the mask centroid: mean of the valid depths around it, deprojected."""
+    vs, us = np.nonzero(mask)
+    u, v = float(us.mean()), float(vs.mean())
+    h, w = mask.shape
+    v0, v1 = max(0, int(v) - window_px), min(h, int(v) + window_px + 1)
+    u0, u1 = max(0, int(u) - window_px), min(w, int(u) + window_px + 1)
+    patch = frame.depth_mm[v0:v1, u0:u1]
+    valid = patch[(patch > 0) & mask[v0:v1, u0:u1]]
+    if valid.size == 0:
+        raise ValueError("no valid depth around the body centroid")
+    z = float(np.median(valid))
+    k = frame.intrinsics
+    p_cam = np.array([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z])
+    return apply(frame.T_base_from_camera, p_cam), (u, v)
+
+
+class Contact(State):
+    """Camera view, body centroid, hover, descend until contact, press to the target force."""
+
+    Params = ContactParams
+    outcomes = ("done", "no_body", "no_contact")
+    writes = ("contact",)
+    description = "find the body with the camera and touch down at the target force"
+
+    def run(self, ctx: Context) -> str:
+        p: ContactParams = self.params  # type: ignore[assignment]
+        rig = rig_of(ctx)
+        robot = rig.robot
+        fast = (p.approach_speed_mm_s, p.approach_accel_mm_s2)
+        robot.move_linear(probe_down_pose(np.array(p.camera_position_mm)), *fast)
+        frame = rig.camera.capture()
+        mask = body_mask(frame.rgb, p.hsv_low, p.hsv_high)
+        n_body = int(mask.sum())
+        ctx.log(f"body pixels: {n_body}")
+        if n_body < p.min_body_px:
+            return "no_body"
+        try:
+            point, uv = contact_point(frame, mask, p.depth_window_px)
+        except ValueError as exc:
+            ctx.log(str(exc), level="WARN")
+            return "no_body"
+        hover = probe_down_pose(point + np.array([0.0, 0.0, p.hover_mm]))
+        robot.move_linear(hover, *fast)
+        try:
+            force, steps = touch_down(rig, p.press)
+        except ContactLost as exc:
+            ctx.log(str(exc), level="WARN")
+            return "no_contact"
+        surface_z = float(probe_position(rig)[2])
+        ctx.set(
+            "contact",
+            ContactPoint(
+                body_point_mm=point.tolist(),
+                body_pixels=n_body,
+                pixel_uv=uv,
+                p0_mm=probe_position(rig).tolist(),
+                surface_z_mm=surface_z,
+                force_n=force,
+                press_steps=steps,
+            ),
+        )
+        ctx.log(f"contact at {np.round(probe_position(rig), 1).tolist()} with {force:.2f} N after {steps} steps")
+        return "done"

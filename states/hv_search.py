@@ -1,0 +1,89 @@
+"""HVSearch: step through waypoints around the contact point until the branching point shows
+(paper Algorithm 2, lines 1-11).
+
+At each waypoint the branching-point model segments the frame, the largest connected component
+is kept (line 5), and the HV counts as found when its area reaches epsilon_0 (the paper's 4000 px
+at 1080 x 500 px of 0.18 mm is about 130 mm^2: 520 px at our 0.5 mm pixels).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from liverfsm.context import Context
+from liverfsm.plugin import State, StateParams
+from liverfsm.states.motion import MotionParams, move_on_body, probe_position, rig_of, settled_frame
+from liverfsm.vision.segment import largest_component, make_segmenter
+
+
+class HVSearchParams(StateParams):
+    pattern: Literal["line", "grid", "spiral"] = Field(
+        "line", description="line: left-right then inferior-superior (the authors'); grid; spiral outwards"
+    )
+    step_mm: float = Field(10.0, gt=0, le=50, description="spacing of the waypoints")
+    extent_lr_mm: float = Field(30.0, ge=0, le=100, description="half-width of the search, left-right (paper: 30 mm)")
+    extent_is_mm: float = Field(50.0, ge=0, le=100, description="half-length of the search, inferior-superior (paper: 50 mm)")
+    area_threshold_px: int = Field(520, gt=0, description="epsilon_0: HV area that counts as found (paper 4000 px at 0.18 mm pixels)")
+    segmenter: Literal["unet", "classical"] = Field("unet", description="branching-point model or the classical baseline")
+    motion: MotionParams = Field(default_factory=MotionParams)
+
+
+class HVHit(BaseModel):
+    position_mm: list[float]
+    area_px: int
+    waypoint: int
+    waypoints_tried: int
+
+
+def search_offsets(pattern: str, step: float, lr: float, is_: float) -> np.ndarray:
+    """(dx, dy) offsets in mm, starting at (0, 0): x inferior-superior, y left-right."""
+    ys = np.arange(-lr, lr + 1e-9, step) if lr > 0 else np.zeros(1)
+    xs = np.arange(-is_, is_ + 1e-9, step) if is_ > 0 else np.zeros(1)
+    if pattern == "line":
+        pts = [(0.0, 0.0)] + [(0.0, y) for y in sorted(ys, key=abs) if y != 0] + [(x, 0.0) for x in sorted(xs, key=abs) if x != 0]
+    elif pattern == "grid":
+        pts = sorted(((x, y) for x in xs for y in ys), key=lambda p: (np.hypot(*p), p))
+    else:  # spiral: square rings outwards, clipped to the extents
+        pts = [(0.0, 0.0)]
+        ring = 1
+        while ring * step <= max(lr, is_) + 1e-9:
+            r = ring * step
+            ring_pts = []
+            for k in range(-ring, ring + 1):
+                ring_pts += [(k * step, -r), (r, k * step), (-k * step, r), (-r, -k * step)]
+            for x, y in ring_pts:
+                if abs(x) <= is_ + 1e-9 and abs(y) <= lr + 1e-9 and (x, y) not in pts:
+                    pts.append((x, y))
+            ring += 1
+    return np.asarray(pts, dtype=float)
+
+
+class HVSearch(State):
+    """Waypoints around p0; the branching-point mask's largest component against epsilon_0."""
+
+    Params = HVSearchParams
+    outcomes = ("found", "not_found")
+    reads = ("contact",)
+    writes = ("hv_hit",)
+    description = "find the hepatic-vein branching point near the contact point (Algorithm 2, lines 1-11)"
+
+    def run(self, ctx: Context) -> str:
+        p: HVSearchParams = self.params  # type: ignore[assignment]
+        rig = rig_of(ctx)
+        segmenter = make_segmenter(p.segmenter, "branch")
+        p0 = np.asarray(ctx.get("contact").p0_mm)
+        offsets = search_offsets(p.pattern, p.step_mm, p.extent_lr_mm, p.extent_is_mm)
+        for i, (dx, dy) in enumerate(offsets):
+            move_on_body(rig, p0[0] + dx, p0[1] + dy, p.motion)
+            frame = settled_frame(rig, p.motion)
+            mask = largest_component(segmenter.segment(frame.image))
+            area = int(mask.sum())
+            ctx.log(f"waypoint {i} ({dx:+.0f}, {dy:+.0f}) mm: HV area {area} px (epsilon_0 {p.area_threshold_px})", level="DEBUG")
+            if area >= p.area_threshold_px:
+                ctx.set("hv_hit", HVHit(position_mm=probe_position(rig).tolist(), area_px=area, waypoint=i, waypoints_tried=i + 1))
+                ctx.log(f"HV found at waypoint {i} with {area} px")
+                return "found"
+        return "not_found"

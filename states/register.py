@@ -1,0 +1,88 @@
+"""Register: map CT to the robot base by registering H_US to the CT's HV annotation
+(paper Algorithm 4).
+
+``method: paper`` is the authors' published registration (Mattes MI on binary volumes, 30
+gradient steps, centroid start); ``method: best`` (the default) is the project's, chosen by
+measurement in benchmarks/register.py. A quality check (the fraction of US vessel voxels that
+land on CT vessel) routes a poor fit to ``poor_fit``; on a retry the next attempt starts from
+other yaw angles. The CT's nominal orientation on the table is a declared param, not a
+hard-coded axis flip.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import Field
+
+from liverfsm.context import Context
+from liverfsm.geometry import apply
+from liverfsm.plugin import State, StateParams
+from liverfsm.vision.register import RegistrationResult, best_settings, paper_settings, register
+from liverfsm.vision.volume import hv_volume_from_labels
+
+# Patient supine with the feet towards +x: CT L -> base +y, P -> base -z, S -> base -x.
+SUPINE_FEET_PLUS_X = ((0.0, 0.0, -1.0), (1.0, 0.0, 0.0), (0.0, -1.0, 0.0))
+
+
+class RegisterParams(StateParams):
+    method: Literal["best", "paper"] = Field("best", description="best: the project's measured winner; paper: the authors' settings")
+    min_quality: float = Field(0.5, ge=0, le=1, description="fraction of US vessel voxels on CT vessel below which the fit is poor")
+    R_base_from_ct: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] = Field(
+        SUPINE_FEET_PLUS_X, description="nominal CT orientation on the table (rows of the 3x3 rotation)"
+    )
+    retry_yaw_offset_deg: float = Field(2.5, ge=0, le=45, description="each retry shifts the yaw starts by this much")
+
+
+class Register(State):
+    """Algorithm 4: resample and crop, centroid translation, rigid registration, composition."""
+
+    Params = RegisterParams
+    outcomes = ("done", "poor_fit")
+    reads = ("h_us", "hv_label")
+    writes = ("T_base_from_ct", "registration")
+    description = "register H_US to the CT's HV annotation: T_base_from_ct (Algorithm 4)"
+
+    def run(self, ctx: Context) -> str:
+        p: RegisterParams = self.params  # type: ignore[assignment]
+        settings = best_settings() if p.method == "best" else paper_settings()
+        if ctx.attempt > 1 and p.method == "best":
+            shift = p.retry_yaw_offset_deg * (ctx.attempt - 1)
+            settings = settings.model_copy(update={"yaw_starts_deg": [y + shift for y in settings.yaw_starts_deg], "seed": ctx.attempt})
+        ctx.check()
+        result: RegistrationResult = register(
+            ctx.get("h_us"), hv_volume_from_labels(ctx.get("hv_label")), settings, R_base_from_ct_prior=np.asarray(p.R_base_from_ct)
+        )
+        ctx.check()
+        ctx.set("registration", result)
+        ctx.log(
+            f"registration ({result.method}): Dice {result.before.dice:.2f} -> {result.after.dice:.2f}, "
+            f"quality {result.quality:.2f}, {result.wall_time_s:.1f} s"
+        )
+        self._report(ctx, result)
+        if result.quality < p.min_quality:
+            ctx.log(f"poor fit: quality {result.quality:.2f} < {p.min_quality}", level="WARN")
+            return "poor_fit"
+        ctx.set("T_base_from_ct", result.T())
+        return "done"
+
+    @staticmethod
+    def _report(ctx: Context, result: RegistrationResult) -> None:
+        """summary.json's ``registration``: the paper's before/after overlap, and on the sim the TRE."""
+        section = {
+            "method": result.method,
+            "attempt": ctx.attempt,
+            "before": result.before.model_dump(),
+            "after": result.after.model_dump(),
+            "quality": result.quality,
+            "wall_time_s": result.wall_time_s,
+            "start_yaw_deg": result.start_yaw_deg,
+        }
+        truth = getattr(ctx.resources, "truth", None)
+        if truth is not None and "targets" in ctx:
+            targets = np.asarray(ctx.get("targets"), dtype=float)
+            errors = np.linalg.norm(apply(result.T(), targets) - truth.ct_to_base(targets), axis=1)
+            section["tre_mm"] = {"median": float(np.median(errors)), "p90": float(np.percentile(errors, 90)), "max": float(errors.max()), "per_target": errors.tolist()}
+        if ctx.recorder is not None:
+            ctx.recorder.set_section("registration", section)

@@ -1,0 +1,101 @@
+"""SliceMatch: refine each target's inferior-superior position by matching US masks against the
+CT (paper appendix, Algorithm "Target Localization and Imaging with Slice-matching").
+
+For each target g: g_hat = T_base_from_ct(g); the probe moves to g' = [g_hat_x, p_cy, Z] and
+sweeps S mm along x in n waypoints; each frame's full-vessel mask is scored against a CT
+reference by OMIA (FFT cross-correlation); the best waypoint's x is the refined r_x.
+``reference: plane`` (default) resamples the HV label on the plane the probe would image at
+g' under T_base_from_ct, which stays right for a yawed phantom; ``reference: axial`` is the
+paper's CT axial slice at the target's index, at 1 mm/px.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from liverfsm.context import Context
+from liverfsm.geometry import apply, invert, probe_down_pose
+from liverfsm.plugin import State, StateParams
+from liverfsm.states.motion import MotionParams, move_on_body, probe_position, rig_of, settled_frame
+from liverfsm.vision.omia import OmiaMatcher, resample_mask
+from liverfsm.vision.segment import make_segmenter
+from liverfsm.vision.slice import ct_axial_slice_mask, ct_plane_mask
+
+
+class SliceMatchParams(StateParams):
+    search_mm: float = Field(20.0, ge=0, le=80, description="S: length of the sweep centred at g_hat_x")
+    n_waypoints: int = Field(21, ge=1, le=201, description="n: waypoints over S (21 over 20 mm: 1 mm steps, as the authors)")
+    reference: Literal["plane", "axial"] = Field("plane", description="plane: HV label on the probe's plane; axial: the paper's CT slice")
+    score: Literal["omia", "normalised"] = Field("normalised", description="omia: the paper's raw area; normalised: OMIA / sqrt(|Y| |Y~|)")
+    max_shift_mm: float | None = Field(15.0, gt=0, description="largest in-plane shift OMIA may use (None: any, as the paper)")
+    segmenter: Literal["unet", "classical"] = Field("unet")
+    motion: MotionParams = Field(default_factory=MotionParams)
+
+
+class TargetEstimate(BaseModel):
+    index: int
+    ct_mm: list[float]
+    g_hat_mm: list[float] = Field(description="T_base_from_ct(g): the registration's estimate")
+    r_mm: list[float] = Field(description="refined estimate [Q_x, g_hat_y, g_hat_z]")
+    sweep_x_mm: list[float]
+    scores: list[float]
+
+
+class SliceMatch(State):
+    """Per target: sweep around g_hat_x, score each mask against the CT reference, keep the best x."""
+
+    Params = SliceMatchParams
+    outcomes = ("done",)
+    reads = ("T_base_from_ct", "hv_label", "targets", "p_branch")
+    writes = ("target_estimates",)
+    description = "refine each target's x by OMIA slice matching (paper appendix)"
+
+    def run(self, ctx: Context) -> str:
+        p: SliceMatchParams = self.params  # type: ignore[assignment]
+        rig = rig_of(ctx)
+        segmenter = make_segmenter(p.segmenter, "full")
+        T = np.asarray(ctx.get("T_base_from_ct"), dtype=float)
+        label = ctx.get("hv_label")
+        p_branch = np.asarray(ctx.get("p_branch"), dtype=float)
+        estimates: list[TargetEstimate] = []
+        for i, g in enumerate(np.asarray(ctx.get("targets"), dtype=float)):
+            g_hat = apply(T, g)
+            move_on_body(rig, g_hat[0], p_branch[1], p.motion)
+            xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
+            if not any(abs(x - g_hat[0]) < 1e-6 for x in xs):
+                xs.append(g_hat[0])  # Algorithm line 4: g' itself is always scored
+            xs.sort()
+            matcher, spacing = None, None
+            scores = []
+            for x in xs:
+                move_on_body(rig, x, p_branch[1], p.motion)
+                frame = settled_frame(rig, p.motion)
+                mask = segmenter.segment(frame.image)
+                if matcher is None:
+                    matcher, spacing = self._reference(p, label, T, g, g_hat, p_branch, frame)
+                us = mask if p.reference == "plane" else resample_mask(mask, frame.spacing_mm, 1.0)
+                shift = None if p.max_shift_mm is None else int(round(p.max_shift_mm / spacing))
+                scores.append(matcher.match(us, shift, normalised=p.score == "normalised").score)
+            best = int(np.argmax(scores))
+            r = np.array([xs[best], g_hat[1], g_hat[2]])
+            estimates.append(
+                TargetEstimate(index=i, ct_mm=g.tolist(), g_hat_mm=g_hat.tolist(), r_mm=r.tolist(), sweep_x_mm=[float(x) for x in xs], scores=scores)
+            )
+            ctx.log(f"target {i}: g_hat_x {g_hat[0]:.1f} -> r_x {r[0]:.1f} mm (best score {scores[best]:.3g})")
+        ctx.set("target_estimates", estimates)
+        return "done"
+
+    @staticmethod
+    def _reference(p: SliceMatchParams, label, T, g, g_hat, p_branch, frame):  # noqa: ANN001, ANN205 - local helper
+        """The CT reference mask and its pixel spacing, made once per target."""
+        if p.reference == "plane":
+            z = float(frame.T_base_from_probe[2, 3])
+            T_ct_from_probe = invert(T) @ probe_down_pose(np.array([g_hat[0], p_branch[1], z]))
+            ref = ct_plane_mask(label, T_ct_from_probe, frame.image.shape, frame.spacing_mm)
+            return OmiaMatcher(ref, frame.image.shape), frame.spacing_mm[1]
+        ref = ct_axial_slice_mask(label, g, T, spacing_mm=1.0)
+        us_shape = resample_mask(np.zeros(frame.image.shape, bool), frame.spacing_mm, 1.0).shape
+        return OmiaMatcher(ref, us_shape), 1.0
