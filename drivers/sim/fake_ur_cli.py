@@ -17,16 +17,14 @@ from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURP
 from liverfsm.drivers.sim.robot import ArmParams, SimArm
 from liverfsm.geometry import probe_down_pose
 
-PROFILES = ("ideal", "bench", "hard")
+from liverfsm.drivers.sim.profiles import PROFILE_NAMES as PROFILES
 
 
 def arm_params_for(profile: str) -> ArmParams:
-    """The arm physics of a difficulty profile: ``ideal`` has a perfect sensor and arm."""
-    if profile == "ideal":
-        return ArmParams(force_noise_n=0.0, torque_noise_nmm=0.0, force_bias_n=0.0, force_drift_n_per_sqrt_s=0.0, repeatability_mm=0.0)
-    if profile == "hard":
-        return ArmParams(force_noise_n=0.8, force_bias_n=5.0, force_drift_n_per_sqrt_s=0.1, repeatability_mm=0.2)
-    return ArmParams()
+    """The arm physics of a difficulty profile (the twin's own profiles)."""
+    from liverfsm.drivers.sim.profiles import sim_profile
+
+    return sim_profile(profile).arm
 
 
 def parse_fault(text: str) -> FaultSpec:
@@ -59,9 +57,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the arm's sensor noise and repeatability")
     p.add_argument("--profile", choices=PROFILES, default="bench", help="difficulty profile of the arm physics")
     p.add_argument("--fault", type=parse_fault, action="append", default=[], help="KIND@AT_S[:DURATION_S[:FORCE_N]]")
-    p.add_argument("--surface-z-mm", type=float, default=120.0, help="height of the body top under the start (no phantom)")
+    p.add_argument(
+        "--surface",
+        choices=("twin", "plane"),
+        default="twin",
+        help="twin: the sim's phantom placed by --seed/--profile (as the sim backend builds it); plane: a flat slab",
+    )
+    p.add_argument("--surface-z-mm", type=float, default=120.0, help="plane: height of the body top under the start")
     p.add_argument("--surface-slope", type=float, default=0.0, help="dz/dx of the body top (a tilted plane)")
-    p.add_argument("--start-mm", type=float, nargs=3, default=(500.0, 0.0, 250.0), help="initial probe tip position")
+    p.add_argument("--start-mm", type=float, nargs=3, default=None, help="initial probe tip (default: the sim's start)")
     p.add_argument("--control-port", type=int, default=CONTROL_PORT, help="JSON-lines fault/status port")
 
 
@@ -79,9 +83,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def build_controller(args: argparse.Namespace) -> FakeURController:
+    """The controller around the twin's arm: the sim backend's trial for (seed, profile), or a plane."""
     params = FakeURParams(host=args.host, faults=list(args.fault), control_port=args.control_port)
-    T0 = probe_down_pose(np.asarray(args.start_mm, dtype=float))
-    arm = SimArm(PlaneSurface(args.surface_z_mm, args.surface_slope, args.start_mm[0]), arm_params_for(args.profile), args.seed, T0)
+    if args.surface == "twin":
+        from liverfsm.cancel import CancelScope
+        from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
+
+        sim = SimSettings(profile=args.profile, seed=args.seed)
+        if args.start_mm is not None:
+            sim = sim.model_copy(update={"start_position_mm": tuple(args.start_mm)})
+        rig = make_sim_rig(sim, CancelScope(), None)
+        arm = rig.robot.arm  # the same SimArm (surface, tool error, sensor) the sim backend drives
+        params = params.model_copy(update={"T_flange_from_probe": rig.calibration.T_flange_from_probe})
+        return FakeURController(params, arm)
+    start = args.start_mm if args.start_mm is not None else (500.0, 0.0, 250.0)
+    T0 = probe_down_pose(np.asarray(start, dtype=float))
+    arm = SimArm(PlaneSurface(args.surface_z_mm, args.surface_slope, start[0]), arm_params_for(args.profile), args.seed, T0)
     return FakeURController(params, arm)
 
 

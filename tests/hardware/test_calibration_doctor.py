@@ -77,7 +77,7 @@ def _write_video(path: Path) -> Path:
 
 
 def test_doctor_command_against_the_stand_ins(tmp_path: Path, fake_factory, capsys: pytest.CaptureFixture) -> None:
-    fake = fake_factory("--profile", "ideal")
+    fake = fake_factory("--profile", "ideal", "--surface", "plane")
     intr = CameraIntrinsics(width=32, height=24, fx=30.0, fy=30.0, cx=16.0, cy=12.0)
     rec = write_recording(tmp_path / "cam.db3", [np.zeros((24, 32, 3), np.uint8)] * 3, [np.full((24, 32), 250.0, np.float32)] * 3, intr, intr)
     cal = save_calibration(Calibration(us_crop=(0, 0, 64, 48)), tmp_path / "cal.yaml")

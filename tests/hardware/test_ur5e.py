@@ -49,7 +49,7 @@ def bench(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[FakeUR, UR
     """One fake controller (ideal sensor, a body top tilted 0.1 along x) and a connected robot."""
     fake = start_fake(
         tmp_path_factory.mktemp("ur"),
-        "--profile", "ideal", "--surface-z-mm", str(SURFACE_Z), "--surface-slope", "0.1", "--start-mm", *map(str, START),
+        "--profile", "ideal", "--surface", "plane", "--surface-z-mm", str(SURFACE_Z), "--surface-slope", "0.1", "--start-mm", *map(str, START),
     )
     scope = CancelScope()
     robot = None
@@ -179,7 +179,7 @@ def test_force_watchdog_stops_the_arm_within_a_control_cycle(fresh) -> None:
 
 
 def test_protective_stop_is_reported_and_unlocked(fake_factory) -> None:
-    fake = fake_factory("--profile", "ideal", "--start-mm", *map(str, START))
+    fake = fake_factory("--profile", "ideal", "--surface", "plane", "--start-mm", *map(str, START))
     scope = CancelScope()
     robot = connect(fake, scope, [])
     try:
@@ -200,7 +200,7 @@ def test_protective_stop_is_reported_and_unlocked(fake_factory) -> None:
 
 
 def test_dropped_connection_ends_in_a_clean_error_and_the_controller_stops(fake_factory) -> None:
-    fake = fake_factory("--profile", "ideal", "--start-mm", *map(str, START))
+    fake = fake_factory("--profile", "ideal", "--surface", "plane", "--start-mm", *map(str, START))
     scope = CancelScope()
     robot = connect(fake, scope, [])
     try:
@@ -224,7 +224,7 @@ def test_dropped_connection_ends_in_a_clean_error_and_the_controller_stops(fake_
 
 
 def test_reconnect_policy_recovers_from_a_short_drop(fake_factory) -> None:
-    fake = fake_factory("--profile", "ideal", "--start-mm", *map(str, START))
+    fake = fake_factory("--profile", "ideal", "--surface", "plane", "--start-mm", *map(str, START))
     scope = CancelScope()
     robot = connect(fake, scope, [], reconnect=ReconnectPolicy(attempts=2, backoff_s=0.5))
     try:
@@ -233,5 +233,30 @@ def test_reconnect_policy_recovers_from_a_short_drop(fake_factory) -> None:
         goal = probe_down_pose(np.array([520.0, 0.0, 170.0]))
         robot.move_linear(goal, 100.0, 500.0)  # the call reconnects first
         assert np.linalg.norm(robot.tcp_pose()[:3, 3] - goal[:3, 3]) < 0.01
+    finally:
+        robot.close()
+
+
+@pytest.mark.slow
+def test_the_fake_serves_the_twins_phantom(fake_factory) -> None:
+    """``--surface twin``: contact happens on the sim backend's placed phantom for the same seed."""
+    from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
+
+    fake = fake_factory("--profile", "ideal", "--seed", "3")
+    sim = make_sim_rig(SimSettings(profile="ideal", seed=3), CancelScope(), None)
+    sim.robot.zero_force_sensor()
+    assert sim.robot.move_until_contact(np.array([0.0, 0.0, -1.0]), 30.0, 5.0, 450.0)
+    z_sim = sim.robot.tcp_pose()[2, 3]  # where the sim backend's own robot touches
+    scope = CancelScope()
+    robot = connect(fake, scope, [])
+    try:
+        T = robot.tcp_pose()
+        assert np.allclose(T[:3, 3], SimSettings().start_position_mm, atol=1e-6)
+        robot.zero_force_sensor()
+        assert robot.move_until_contact(np.array([0.0, 0.0, -1.0]), 30.0, 5.0, 450.0)
+        p = robot.tcp_pose()[:3, 3]
+        assert float(sim.truth.surface_z_mm(p[0], p[1])) - p[2] > 0.5  # on the phantom, pressed in
+        # the same contact over RTDE, give or take the client's detection lag and braking
+        assert abs(p[2] - z_sim) < 0.6
     finally:
         robot.close()
