@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from liverfsm.drivers.sim import rtde_wire as wire
 from liverfsm.drivers.sim.trajectory import linear_profile
-from liverfsm.geometry import T_from_ur_pose, invert, make_T, rotvec_from_matrix, ur_pose_from_T
+from liverfsm.geometry import T_from_ur_pose, invert, make_T, ur_pose_from_T
 
 RTDE_PORT = 30004
 DASHBOARD_PORT = 29999
