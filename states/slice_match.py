@@ -7,6 +7,11 @@ reference by OMIA (FFT cross-correlation); the best waypoint's x is the refined 
 ``reference: plane`` (default) resamples the HV label on the plane the probe would image at
 g' under T_base_from_ct, which stays right for a yawed phantom; ``reference: axial`` is the
 paper's CT axial slice at the target's index, at 1 mm/px.
+
+``mode: sweep`` (the default) uses the whole sweep at once instead of the best single frame:
+each frame is compared with the CT plane at its own x plus a candidate offset, and the offset
+that fits all frames best is the registration's local error along x
+(:func:`liverfsm.vision.sweep_match.sweep_offset`); ``mode: single`` is the paper's.
 """
 
 from __future__ import annotations
@@ -23,14 +28,17 @@ from liverfsm.states.motion import MotionParams, move_on_body, probe_position, r
 from liverfsm.vision.omia import OmiaMatcher, resample_mask
 from liverfsm.vision.segment import make_segmenter
 from liverfsm.vision.slice import ct_axial_slice_mask, ct_plane_mask
+from liverfsm.vision.sweep_match import SweepMatch, sweep_offset
 
 
 class SliceMatchParams(StateParams):
+    mode: Literal["sweep", "single"] = Field("sweep", description="sweep: fit the whole sweep's offset; single: the paper's best frame")
+    max_offset_mm: float = Field(10.0, ge=0, le=40, description="sweep mode: largest registration error along x searched for")
     search_mm: float = Field(20.0, ge=0, le=80, description="S: length of the sweep centred at g_hat_x")
     n_waypoints: int = Field(21, ge=1, le=201, description="n: waypoints over S (21 over 20 mm: 1 mm steps, as the authors)")
     reference: Literal["plane", "axial"] = Field("plane", description="plane: HV label on the probe's plane; axial: the paper's CT slice")
     score: Literal["omia", "normalised"] = Field("normalised", description="omia: the paper's raw area; normalised: OMIA / sqrt(|Y| |Y~|)")
-    max_shift_mm: float | None = Field(15.0, gt=0, description="largest in-plane shift OMIA may use (None: any, as the paper)")
+    max_shift_mm: float | None = Field(8.0, gt=0, description="largest in-plane shift the score may use (None: any, as the paper)")
     segmenter: Literal["unet", "classical"] = Field("unet")
     motion: MotionParams = Field(default_factory=MotionParams)
 
@@ -41,7 +49,8 @@ class TargetEstimate(BaseModel):
     g_hat_mm: list[float] = Field(description="T_base_from_ct(g): the registration's estimate")
     r_mm: list[float] = Field(description="refined estimate [Q_x, g_hat_y, g_hat_z]")
     sweep_x_mm: list[float]
-    scores: list[float]
+    scores: list[float] = Field(description="single mode: per frame; sweep mode: per offset")
+    offsets_mm: list[float] = Field(default_factory=list, description="sweep mode: the candidate offsets scored")
 
 
 class SliceMatch(State):
@@ -65,37 +74,62 @@ class SliceMatch(State):
             g_hat = apply(T, g)
             move_on_body(rig, g_hat[0], p_branch[1], p.motion)
             xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
-            if not any(abs(x - g_hat[0]) < 1e-6 for x in xs):
+            if p.mode == "single" and not any(abs(x - g_hat[0]) < 1e-6 for x in xs):
                 xs.append(g_hat[0])  # Algorithm line 4: g' itself is always scored
             xs.sort()
-            matcher, spacing = None, None
-            scores = []
+            frames, masks = [], []
             for x in xs:
                 move_on_body(rig, x, p_branch[1], p.motion)
-                frame = settled_frame(rig, p.motion)
-                mask = segmenter.segment(frame.image)
-                if matcher is None:
-                    matcher, spacing = self._reference(p, label, T, g, g_hat, p_branch, frame)
-                us = mask if p.reference == "plane" else resample_mask(mask, frame.spacing_mm, 1.0)
-                shift = None if p.max_shift_mm is None else int(round(p.max_shift_mm / spacing))
-                scores.append(matcher.match(us, shift, normalised=p.score == "normalised").score)
-            best = int(np.argmax(scores))
-            r = np.array([xs[best], g_hat[1], g_hat[2]])
+                frames.append(settled_frame(rig, p.motion))
+                masks.append(segmenter.segment(frames[-1].image))
+            if p.mode == "sweep" and len(xs) > 1:
+                match = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
+                r_x, scores, offsets = g_hat[0] - match.best_offset_mm, match.scores, match.offsets_mm
+            else:
+                scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
+                r_x, offsets = xs[int(np.argmax(scores))], []
+            r = np.array([r_x, g_hat[1], g_hat[2]])
             estimates.append(
-                TargetEstimate(index=i, ct_mm=g.tolist(), g_hat_mm=g_hat.tolist(), r_mm=r.tolist(), sweep_x_mm=[float(x) for x in xs], scores=scores)
+                TargetEstimate(
+                    index=i, ct_mm=g.tolist(), g_hat_mm=g_hat.tolist(), r_mm=r.tolist(),
+                    sweep_x_mm=[float(x) for x in xs], scores=scores, offsets_mm=offsets,
+                )
             )
-            ctx.log(f"target {i}: g_hat_x {g_hat[0]:.1f} -> r_x {r[0]:.1f} mm (best score {scores[best]:.3g})")
+            ctx.log(f"target {i}: g_hat_x {g_hat[0]:.1f} -> r_x {r[0]:.1f} mm (best score {max(scores):.3g})")
         ctx.set("target_estimates", estimates)
         return "done"
 
     @staticmethod
-    def _reference(p: SliceMatchParams, label, T, g, g_hat, p_branch, frame):  # noqa: ANN001, ANN205 - local helper
-        """The CT reference mask and its pixel spacing, made once per target."""
+    def _single(p: SliceMatchParams, label, T, g, g_hat, p_branch, frames, masks) -> list[float]:  # noqa: ANN001
+        """The paper's score of each frame against one CT reference made at g'."""
+        frame = frames[0]
         if p.reference == "plane":
-            z = float(frame.T_base_from_probe[2, 3])
+            z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
             T_ct_from_probe = invert(T) @ probe_down_pose(np.array([g_hat[0], p_branch[1], z]))
-            ref = ct_plane_mask(label, T_ct_from_probe, frame.image.shape, frame.spacing_mm)
-            return OmiaMatcher(ref, frame.image.shape), frame.spacing_mm[1]
-        ref = ct_axial_slice_mask(label, g, T, spacing_mm=1.0)
-        us_shape = resample_mask(np.zeros(frame.image.shape, bool), frame.spacing_mm, 1.0).shape
-        return OmiaMatcher(ref, us_shape), 1.0
+            matcher = OmiaMatcher(ct_plane_mask(label, T_ct_from_probe, frame.image.shape, frame.spacing_mm), frame.image.shape)
+            spacing = frame.spacing_mm[1]
+        else:
+            ref = ct_axial_slice_mask(label, g, T, spacing_mm=1.0)
+            matcher = OmiaMatcher(ref, resample_mask(np.zeros(frame.image.shape, bool), frame.spacing_mm, 1.0).shape)
+            spacing = 1.0
+        shift = None if p.max_shift_mm is None else int(round(p.max_shift_mm / spacing))
+        scores = []
+        for mask in masks:
+            us = mask if p.reference == "plane" else resample_mask(mask, frame.spacing_mm, 1.0)
+            scores.append(matcher.match(us, shift, normalised=p.score == "normalised").score)
+        return scores
+
+    @staticmethod
+    def _sweep(p: SliceMatchParams, label, T, xs: np.ndarray, p_branch, frames, masks) -> SweepMatch:  # noqa: ANN001
+        """The whole sweep against CT planes at each frame's x plus every candidate offset."""
+        frame = frames[0]
+        step = float(xs[1] - xs[0])
+        K = int(round(p.max_offset_mm / step))
+        z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
+        plane_x = xs[0] + (np.arange(len(xs) + 2 * K) - K) * step
+        planes = np.stack([
+            ct_plane_mask(label, invert(T) @ probe_down_pose(np.array([x, p_branch[1], z])), frame.image.shape, frame.spacing_mm)
+            for x in plane_x
+        ])
+        shift = 10**6 if p.max_shift_mm is None else int(round(p.max_shift_mm / frame.spacing_mm[1]))
+        return sweep_offset(np.stack(masks), planes, step, max_shift_px=(shift, shift))
