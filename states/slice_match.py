@@ -70,18 +70,23 @@ class SliceMatch(State):
         label = ctx.get("hv_label")
         p_branch = np.asarray(ctx.get("p_branch"), dtype=float)
         estimates: list[TargetEstimate] = []
+        sweeps: dict[tuple[float, ...], tuple[list, list]] = {}  # targets at the same x share one sweep
         for i, g in enumerate(np.asarray(ctx.get("targets"), dtype=float)):
             g_hat = apply(T, g)
-            move_on_body(rig, g_hat[0], p_branch[1], p.motion)
             xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
             if p.mode == "single" and not any(abs(x - g_hat[0]) < 1e-6 for x in xs):
                 xs.append(g_hat[0])  # Algorithm line 4: g' itself is always scored
             xs.sort()
-            frames, masks = [], []
-            for x in xs:
-                move_on_body(rig, x, p_branch[1], p.motion)
-                frames.append(settled_frame(rig, p.motion))
-                masks.append(segmenter.segment(frames[-1].image))
+            key = tuple(round(x, 1) for x in xs)
+            if key not in sweeps:
+                move_on_body(rig, g_hat[0], p_branch[1], p.motion)
+                frames, masks = [], []
+                for x in xs:
+                    move_on_body(rig, x, p_branch[1], p.motion)
+                    frames.append(settled_frame(rig, p.motion))
+                    masks.append(segmenter.segment(frames[-1].image))
+                sweeps[key] = (frames, masks)
+            frames, masks = sweeps[key]
             if p.mode == "sweep" and len(xs) > 1:
                 match = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
                 r_x, scores, offsets = g_hat[0] - match.best_offset_mm, match.scores, match.offsets_mm
