@@ -71,6 +71,7 @@ class SliceMatch(State):
         p_branch = np.asarray(ctx.get("p_branch"), dtype=float)
         estimates: list[TargetEstimate] = []
         sweeps: dict[tuple[float, ...], tuple[list, list]] = {}  # targets at the same x share one sweep
+        matches: dict[tuple[float, ...], SweepMatch] = {}
         for i, g in enumerate(np.asarray(ctx.get("targets"), dtype=float)):
             g_hat = apply(T, g)
             xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
@@ -88,7 +89,9 @@ class SliceMatch(State):
                 sweeps[key] = (frames, masks)
             frames, masks = sweeps[key]
             if p.mode == "sweep" and len(xs) > 1:
-                match = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
+                if key not in matches:
+                    matches[key] = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
+                match = matches[key]
                 r_x, scores, offsets = g_hat[0] - match.best_offset_mm, match.scores, match.offsets_mm
             else:
                 scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
