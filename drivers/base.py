@@ -16,6 +16,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from liverfsm.clock import Clock
+from liverfsm.drivers.safety import MAX_CONTACT_FORCE_N
 
 
 @dataclass(slots=True)
@@ -79,7 +80,7 @@ class ForceHold(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    target_n: float = Field(20.0, gt=0, description="contact force to hold")
+    target_n: float = Field(20.0, gt=0, le=MAX_CONTACT_FORCE_N, description="contact force to hold (safety cap 45 N)")
     tolerance_n: float = Field(1.0, gt=0, description="band half-width before correcting")
     gain_mm_per_n: float = Field(0.08, gt=0, description="admittance: depth change per newton of error, per controller update")
     max_correction_mm: float = Field(15.0, gt=0, description="largest depth change from the commanded path")

@@ -14,11 +14,14 @@ from typing import Any
 from pydantic import Field, model_validator
 
 from liverfsm.drivers.base import ProbeTick, RobotTick
+from liverfsm.drivers.safety import MAX_CONTACT_FORCE_N, workspace_problems
 from liverfsm.watchdog import Monitor, MonitorParams, Trip
 
 
 class ForceLimitParams(MonitorParams):
-    max_force_n: float = Field(45.0, gt=0, description="largest zeroed contact force norm allowed (N)")
+    max_force_n: float = Field(
+        MAX_CONTACT_FORCE_N, gt=0, le=MAX_CONTACT_FORCE_N, description="largest zeroed contact force norm allowed (N; safety cap 45)"
+    )
 
 
 class ForceLimit(Monitor):
@@ -55,6 +58,9 @@ class WorkspaceBoxParams(MonitorParams):
     def _ordered(self) -> WorkspaceBoxParams:
         if any(lo >= hi for lo, hi in zip(self.min_mm, self.max_mm)):
             raise ValueError(f"workspace min_mm {self.min_mm} must be below max_mm {self.max_mm} on every axis")
+        problems = workspace_problems(self.min_mm, self.max_mm)
+        if problems:
+            raise ValueError("; ".join(problems))
         return self
 
 

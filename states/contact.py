@@ -15,6 +15,7 @@ from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import RgbdFrame
+from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S
 from liverfsm.geometry import apply, probe_down_pose
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import ContactLost, PressParams, probe_position, rig_of, touch_down
@@ -26,7 +27,7 @@ class ContactParams(StateParams):
     camera_position_mm: tuple[float, float, float] = Field(
         (430.0, 0.0, 500.0), description="probe-tip position for the camera view (default pose), base frame"
     )
-    approach_speed_mm_s: float = Field(30.0, gt=0, le=250, description="free-space speed (paper: 0.03 m/s)")
+    approach_speed_mm_s: float = Field(30.0, gt=0, le=MAX_FREE_SPEED_MM_S, description="free-space speed (paper: 0.03 m/s)")
     approach_accel_mm_s2: float = Field(100.0, gt=0, le=1500, description="free-space acceleration (paper: 0.1 m/s^2)")
     hsv_low: HSV = Field((0, 80, 30), description="lowest body colour, OpenCV HSV (hue 0-179)")
     hsv_high: HSV = Field((25, 255, 255), description="highest body colour, OpenCV HSV (hue 0-179)")

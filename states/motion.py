@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import ForceHold, Rig, UsFrame
+from liverfsm.drivers.safety import MAX_CONTACT_FORCE_N, MAX_FREE_SPEED_MM_S, MAX_SPEED_IN_CONTACT_MM_S
 from liverfsm.geometry import T_probe_from_image, probe_down_pose
 
 
@@ -24,10 +25,10 @@ class PressParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    descend_speed_mm_s: float = Field(5.0, gt=0, le=50, description="speed of the move until contact")
+    descend_speed_mm_s: float = Field(5.0, gt=0, le=MAX_SPEED_IN_CONTACT_MM_S, description="speed of the move until contact")
     contact_threshold_n: float = Field(2.0, gt=0, le=20, description="force that counts as touching")
     max_descend_mm: float = Field(120.0, gt=0, le=500, description="farthest the probe descends looking for the body")
-    target_force_n: float = Field(20.0, gt=0, le=45, description="contact force to press to (paper: 20 N)")
+    target_force_n: float = Field(20.0, gt=0, le=MAX_CONTACT_FORCE_N, description="contact force to press to (paper: 20 N)")
     tolerance_n: float = Field(0.5, gt=0, le=10, description="force band half-width (paper: 0.5 N)")
     step_mm: float = Field(0.5, gt=0, le=5, description="largest press step (paper: 0.5 mm)")
     speed_mm_s: float = Field(1.0, gt=0, le=20, description="press speed (paper: 0.001 m/s)")
@@ -44,14 +45,14 @@ class MotionParams(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    speed_mm_s: float = Field(10.0, gt=0, le=50, description="probe speed on the body (paper: 0.01 m/s)")
+    speed_mm_s: float = Field(10.0, gt=0, le=MAX_SPEED_IN_CONTACT_MM_S, description="probe speed on the body (paper: 0.01 m/s)")
     accel_mm_s2: float = Field(100.0, gt=0, le=1000, description="acceleration on the body (paper: 0.1 m/s^2)")
     settle_s: float = Field(0.1, ge=0, le=5, description="hold still before a frame (paper: 0.1 s stop-and-shoot)")
     hold_force: bool = Field(True, description="hold the contact force while moving (False: position-only, as the authors)")
     force: ForceHold = Field(default_factory=ForceHold, description="the force band held while moving")
     max_slide_mm: float = Field(25.0, gt=0, le=500, description="longer moves lift off, travel in the air and touch down again")
     lift_mm: float = Field(20.0, gt=0, le=200, description="how far to lift for such a move")
-    air_speed_mm_s: float = Field(30.0, gt=0, le=250, description="speed in the air")
+    air_speed_mm_s: float = Field(30.0, gt=0, le=MAX_FREE_SPEED_MM_S, description="speed in the air")
     press: PressParams = Field(default_factory=PressParams, description="how to touch down again after a lift")
 
 

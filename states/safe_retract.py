@@ -11,14 +11,15 @@ import numpy as np
 from pydantic import Field
 
 from liverfsm.context import Context
+from liverfsm.drivers.safety import MAX_SPEED_IN_CONTACT_MM_S, WORKSPACE_MAX_MM
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import rig_of
 
 
 class SafeRetractParams(StateParams):
     lift_mm: float = Field(80.0, gt=0, le=500, description="lift at least this far above the current position")
-    safe_z_mm: float = Field(300.0, ge=0, le=1000, description="and at least to this height above the base")
-    speed_mm_s: float = Field(20.0, gt=0, le=100, description="lift speed (limited: the probe may still touch the body)")
+    safe_z_mm: float = Field(300.0, ge=0, le=WORKSPACE_MAX_MM[2], description="and at least to this height above the base")
+    speed_mm_s: float = Field(20.0, gt=0, le=MAX_SPEED_IN_CONTACT_MM_S, description="lift speed (limited: the probe may still touch the body)")
     accel_mm_s2: float = Field(100.0, gt=0, le=1000)
 
 
