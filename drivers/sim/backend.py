@@ -19,6 +19,7 @@ from liverfsm.backend import Backend, Resources, RunOptions
 from liverfsm.cancel import CancelScope
 from liverfsm.clock import VirtualClock
 from liverfsm.drivers.base import Calibration, ProbeTick, Rig, RgbdFrame, UsFrame
+from liverfsm.drivers.safety import install_safety_monitors
 from liverfsm.drivers.sim.camera_render import CameraRenderer
 from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault
 from liverfsm.drivers.sim.phantom import PhantomSpec, make_phantom
@@ -354,7 +355,12 @@ def _robot_fault_hook(arm: SimArm, faults: FaultSchedule):  # noqa: ANN202 - a c
 
 
 class SimBackend(Backend):
-    """``drivers.backend: sim``: the digital twin; ``--seed``, ``--profile`` and ``--fault`` apply."""
+    """``drivers.backend: sim``: the digital twin; ``--seed``, ``--profile`` and ``--fault`` apply.
+
+    :meth:`open` always appends the hard safety monitors (a force limit at the 45 N cap and
+    the capped workspace box, :func:`liverfsm.drivers.safety.install_safety_monitors`) to the
+    run's watchdogs, after the mission's own: no mission can remove them.
+    """
 
     Settings: ClassVar[type[BaseModel]] = SimSettings
     description: ClassVar[str] = "digital twin: seeded phantom, simulated UR5e, D405 and B-mode probe; virtual clock"
@@ -371,4 +377,5 @@ class SimBackend(Backend):
             updates["faults"] = [*settings.faults, *(parse_fault(f) for f in options.faults)]
         if updates:
             settings = SimSettings.model_validate({**settings.model_dump(), **updates})
+        install_safety_monitors(watchdogs)
         return make_sim_rig(settings, scope, watchdogs)  # type: ignore[return-value]

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from liverfsm.cancel import CancelScope
 from liverfsm.clock import VirtualClock
 from liverfsm.drivers.base import ForceHold, ProtectiveStop, RobotTick, SafetyStatus
+from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S, SAFETY_CAPS, SafetyCaps
 from liverfsm.drivers.sim.trajectory import linear_path_length_mm, trapezoid_arc_mm
 from liverfsm.geometry import invert, matrix_from_rotvec, rotvec_from_matrix
 from liverfsm.watchdog import Watchdogs
@@ -65,7 +66,9 @@ class ArmParams(BaseModel):
     force_drift_n_per_sqrt_s: float = Field(0.05, ge=0, description="random-walk drift of each force axis")
     repeatability_mm: float = Field(0.1, ge=0, description="std per axis of where the tip really stops, per move end")
     protective_stop_n: float = Field(150.0, gt=0, description="hard limit of the true contact force: the arm freezes")
-    max_speed_mm_s: float = Field(500.0, gt=0, description="fastest TCP speed a move may ask for")
+    max_speed_mm_s: float = Field(
+        MAX_FREE_SPEED_MM_S, gt=0, le=MAX_FREE_SPEED_MM_S, description="fastest TCP speed a move may ask for (safety cap)"
+    )
     max_accel_mm_s2: float = Field(5000.0, gt=0, description="largest TCP acceleration a move may ask for")
     contact_accel_mm_s2: float = Field(100.0, gt=0, description="acceleration of move_until_contact")
     force_filter_s: float = Field(0.01, gt=0, description="low-pass time constant of the contact detector")
@@ -306,6 +309,12 @@ class SimRobot:
     :class:`liverfsm.cancel.Cancelled`; a protective stop raises :class:`ProtectiveStop`.
     ``fault_hook`` (the rig's fault schedule) is called with the clock time on each tick
     while it is set.
+
+    The safety caps (:mod:`liverfsm.drivers.safety`) hold here whatever the caller asks: a
+    move faster than the free-space cap is refused, a move that starts in contact (or holds
+    a force, or seeks contact) faster than the in-contact cap is refused, and touching
+    anything at a tick speed above the in-contact cap latches a protective stop, as a UR
+    controller's safety limits do.
     """
 
     def __init__(
@@ -314,8 +323,11 @@ class SimRobot:
         clock: VirtualClock,
         scope: CancelScope,
         watchdogs: Watchdogs | None = None,
+        caps: SafetyCaps = SAFETY_CAPS,
     ) -> None:
         self.arm = arm
+        self.caps = caps
+        self._contact_cap = caps.max_speed_in_contact_mm_s
         self.clock = clock
         self.scope = scope
         self.watchdogs = watchdogs
@@ -356,7 +368,7 @@ class SimRobot:
         corrections stay applied after the move (``tcp_pose`` reports them).
         """
         T_goal = _checked_pose(T_base_from_tcp)
-        self._check_motion(speed_mm_s, accel_mm_s2)
+        self._check_motion(speed_mm_s, accel_mm_s2, in_contact=hold_force is not None or self._touching())
         self._begin()
         T_start = self.arm.pose()
         length = linear_path_length_mm(T_start, T_goal)
@@ -417,7 +429,7 @@ class SimRobot:
         if not (force_threshold_n > 0 and max_travel_mm > 0):
             raise ValueError("force_threshold_n and max_travel_mm must be positive")
         d = d / norm
-        self._check_motion(speed_mm_s, self.arm.params.contact_accel_mm_s2)
+        self._check_motion(speed_mm_s, self.arm.params.contact_accel_mm_s2, in_contact=True)
         self._begin()
         T = self.arm.pose()
         p0 = T[:3, 3].copy()
@@ -492,6 +504,10 @@ class SimRobot:
         self._last_t = now
         if self.fault_hook is not None:
             self.fault_hook(now)
+        if speed_mm_s > self._contact_cap and arm._normal_n > self._in_contact_n and not arm.protective_stop:
+            arm.trigger_protective_stop(
+                f"protective stop: touched at {speed_mm_s:.0f} mm/s > safety cap {self._contact_cap:g} mm/s in contact"
+            )
         f = arm._wrench[:3] - self._zero3
         f0, f1, f2 = f.tolist()
         a = self._alpha
@@ -516,7 +532,9 @@ class SimRobot:
             err = hold.target_n - self._hold_sum / self._hold_n
             self._hold_sum, self._hold_n = 0.0, 0
             step = -hold.gain_mm_per_n * err if abs(err) > 0.25 * hold.tolerance_n else 0.0
-            rate = step / n_win
+            # the correction is a motion in contact: never faster than the safety cap
+            cap = self._contact_cap * self._dt
+            rate = min(cap, max(-cap, step / n_win))
         z_corr = min(hold.max_correction_mm, max(-hold.max_correction_mm, z_corr + rate))
         return z_corr, rate, err
 
@@ -541,10 +559,17 @@ class SimRobot:
         self.clock.advance(seconds)
         self._catch_up()
 
-    def _check_motion(self, speed_mm_s: float, accel_mm_s2: float) -> None:
+    def _touching(self) -> bool:
+        """The probe touches the body or the table now (the twin's true contact force)."""
+        return self.arm.contact_force_n() > self._in_contact_n
+
+    def _check_motion(self, speed_mm_s: float, accel_mm_s2: float, in_contact: bool = False) -> None:
         p = self.arm.params
-        if not (0 < speed_mm_s <= p.max_speed_mm_s):
-            raise ValueError(f"speed {speed_mm_s} mm/s outside (0, {p.max_speed_mm_s}]")
+        top = min(p.max_speed_mm_s, self.caps.max_free_speed_mm_s)
+        if not (0 < speed_mm_s <= top):
+            raise ValueError(f"speed {speed_mm_s} mm/s outside (0, {top:g}]")
+        if in_contact and speed_mm_s > self._contact_cap:
+            raise ValueError(f"speed {speed_mm_s} mm/s in contact exceeds the safety cap {self._contact_cap:g} mm/s")
         if not (0 < accel_mm_s2 <= p.max_accel_mm_s2):
             raise ValueError(f"acceleration {accel_mm_s2} mm/s^2 outside (0, {p.max_accel_mm_s2}]")
 
