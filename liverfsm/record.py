@@ -2,6 +2,11 @@
 
 Everything is written as it happens (events line-buffered, the summary after every state),
 so a run that stops early still leaves a record a person can read and a tool can parse.
+
+The recording has three time lines: ``mission_time`` (the mission clock, virtual on the sim),
+``step`` (the events.jsonl sequence number) and ``frame`` (a sequence a domain logger advances
+per sensor frame with :meth:`RunRecorder.next_frame`). Domain code adds its own loggers with
+:meth:`RunRecorder.attachment` and flushes them at the end through :meth:`RunRecorder.on_close`.
 """
 
 from __future__ import annotations
@@ -10,11 +15,14 @@ import datetime as dt
 import json
 import threading
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable, Iterable, Literal, TypeVar
 
 import rerun as rr
 from pydantic import BaseModel, ConfigDict, Field
 
+from liverfsm.blueprint import default_blueprint
+
+A = TypeVar("A")
 Outcome = Literal["success", "failure", "aborted", "running"]
 LEVELS = {"DEBUG": rr.TextLogLevel.DEBUG, "INFO": rr.TextLogLevel.INFO, "WARN": rr.TextLogLevel.WARN, "ERROR": rr.TextLogLevel.ERROR}
 
@@ -94,16 +102,27 @@ class RunRecorder:
         self._lock = threading.RLock()
         self._events = open(self.run_dir / "events.jsonl", "a", buffering=1, encoding="utf-8")
         self._step = 0
+        self._frame = 0
         self._closed = False
+        self._attachments: dict[str, Any] = {}
+        self._closers: list[Callable[[], None]] = []
         self.rec: rr.RecordingStream | None = None
         if record:
             self.rec = rr.RecordingStream("liverfsm", recording_id=self.run_dir.name)
-            self.rec.save(str(self.run_dir / "run.rrd"))
-            if viewer == "spawn":
-                self.rec.spawn(connect=True)
-            elif viewer:
-                self.rec.connect_grpc(viewer)
+            self.rec.set_sinks(*self._sinks(viewer))
+            self.rec.send_blueprint(default_blueprint())
         self.write_summary()
+
+    def _sinks(self, viewer: str | None) -> list[Any]:
+        """run.rrd always; a live viewer as well (one sink each: ``save`` + ``connect`` would replace the file)."""
+        sinks: list[Any] = [rr.FileSink(str(self.run_dir / "run.rrd"))]
+        if viewer == "spawn":
+            port = 9876
+            rr.spawn(port=port, connect=False)
+            sinks.append(rr.GrpcSink(f"rerun+http://127.0.0.1:{port}/proxy"))
+        elif viewer:
+            sinks.append(rr.GrpcSink(viewer))
+        return sinks
 
     def set_clock(self, now: Callable[[], float]) -> None:
         self._now = now
@@ -123,19 +142,63 @@ class RunRecorder:
                 self._events.write(json.dumps(record) + "\n")
             return record
 
-    def time(self) -> None:
-        """Set the recording's time lines to now (mission clock and the event sequence)."""
+    def time(self, t_s: float | None = None) -> None:
+        """Set the recording's time lines to now (or ``t_s``): mission clock, event and frame sequences."""
         if self.rec is not None:
-            self.rec.set_time("mission_time", duration=self._now())
+            self.rec.set_time("mission_time", duration=self._now() if t_s is None else t_s)
             self.rec.set_time("step", sequence=self._step)
+            self.rec.set_time("frame", sequence=self._frame)
 
-    def log(self, entity: str, archetype: Any, static: bool = False) -> None:
-        """Log to the recording at the current mission time (no-op without recording)."""
+    @property
+    def recording(self) -> bool:
+        """True while a rerun stream is open (False with ``--no-record`` and after close)."""
+        return self.rec is not None and not self._closed
+
+    def next_frame(self) -> int:
+        """Advance the ``frame`` time line (one per sensor frame a domain logger records)."""
+        with self._lock:
+            self._frame += 1
+            return self._frame
+
+    def log(self, entity: str, archetype: Any, static: bool = False, t_s: float | None = None) -> None:
+        """Log to the recording at the current mission time, or at ``t_s`` (no-op without recording)."""
         if self.rec is None or self._closed:
             return
         with self._lock:
-            self.time()
+            self.time(t_s)
             self.rec.log(entity, archetype, static=static)
+
+    def send_columns(self, entity: str, times_s: Iterable[float], columns: Iterable[Any]) -> None:
+        """Log many rows at once (telemetry): one per mission time, at the current step and frame."""
+        if self.rec is None or self._closed:
+            return
+        times = list(times_s)
+        if not times:
+            return
+        with self._lock:
+            indexes = [
+                rr.TimeColumn("mission_time", duration=times),
+                rr.TimeColumn("step", sequence=[self._step] * len(times)),
+                rr.TimeColumn("frame", sequence=[self._frame] * len(times)),
+            ]
+            self.rec.send_columns(entity, indexes, columns)
+
+    def send_blueprint(self, blueprint: Any) -> None:
+        """Replace the generic layout with a domain's (saved in run.rrd, shown on opening it)."""
+        if self.rec is not None and not self._closed:
+            self.rec.send_blueprint(blueprint)
+
+    def attachment(self, key: str, factory: Callable[[], A]) -> A:
+        """The run's one object under ``key`` (a domain logger), made by ``factory`` on first use."""
+        with self._lock:
+            if key not in self._attachments:
+                self._attachments[key] = factory()
+            return self._attachments[key]
+
+    def on_close(self, fn: Callable[[], None]) -> None:
+        """Call ``fn`` before the recording is closed (flush buffered telemetry)."""
+        with self._lock:
+            self._closers.append(fn)
 
     def log_text(self, text: str, level: str = "INFO", state: str | None = None, entity: str = "mission/log") -> None:
         self.log(entity, rr.TextLog(f"[{state}] {text}" if state else text, level=LEVELS.get(level, rr.TextLogLevel.INFO)))
@@ -159,8 +222,16 @@ class RunRecorder:
             if self._closed:
                 return
             self.write_summary()
+            for fn in self._closers:
+                try:
+                    fn()
+                except Exception as exc:  # a logger's bug must not lose the files
+                    self.event("error", where="recording", error=f"{type(exc).__name__}: {exc}")
             if self.rec is not None:
-                self.rec.flush()
+                try:
+                    self.rec.flush()
+                except RuntimeError as exc:  # an unreachable live viewer; run.rrd is still complete
+                    self.event("error", where="recording", error=str(exc))
                 self.rec.disconnect()
             self._closed = True
             self._events.close()
