@@ -143,13 +143,43 @@ def cmd_graph(args: argparse.Namespace) -> int:
     return 0
 
 
-def _field_rows(model: type[BaseModel]) -> list[str]:
+def _type_name(annotation: Any) -> str:
+    """``int``, ``'a' | 'b'``, ``float | None``, ``MotionParams``: readable, not typing's repr."""
+    import typing
+
+    origin = typing.get_origin(annotation)
+    if origin is typing.Literal:
+        return " | ".join(repr(a) for a in typing.get_args(annotation))
+    if origin is not None:
+        args = ", ".join(_type_name(a) for a in typing.get_args(annotation))
+        name = getattr(origin, "__name__", str(origin))
+        return args.replace(", ", " | ") if name in ("Union", "UnionType") else f"{name}[{args}]"
+    return getattr(annotation, "__name__", str(annotation)).replace("NoneType", "None")
+
+
+def _bounds(metadata: list[Any]) -> str:
+    symbols = {"gt": ">", "ge": ">=", "lt": "<", "le": "<="}
+    out = []
+    for m in metadata:
+        for attr, sym in symbols.items():
+            value = getattr(m, attr, None)
+            if value is not None:
+                out.append(f"{sym} {value}")
+    return ", ".join(out)
+
+
+def _field_rows(model: type[BaseModel], prefix: str = "") -> list[str]:
+    """One line per param (nested models flattened to dotted names, as --set spells them)."""
     rows = []
     for name, field in model.model_fields.items():
-        ann = getattr(field.annotation, "__name__", None) or str(field.annotation).replace("typing.", "")
-        default = "required" if field.is_required() else repr(field.get_default(call_default_factory=True))
-        bounds = " ".join(str(m) for m in field.metadata)
-        rows.append(f"      {name}: {ann} = {default}{'  [' + bounds + ']' if bounds else ''}  {field.description or ''}".rstrip())
+        default = "required" if field.is_required() else field.get_default(call_default_factory=True)
+        if isinstance(default, BaseModel):
+            rows.append(f"      {prefix}{name}: {type(default).__name__}  {field.description or ''}".rstrip())
+            rows.extend(_field_rows(type(default), f"{prefix}{name}."))
+            continue
+        bounds = _bounds(field.metadata)
+        shown = "required" if default == "required" else repr(default)
+        rows.append(f"      {prefix}{name}: {_type_name(field.annotation)} = {shown}{'  [' + bounds + ']' if bounds else ''}  {field.description or ''}".rstrip())
     return rows
 
 
