@@ -42,7 +42,7 @@ from liverfsm.cancel import CancelReason, CancelScope, Cancelled
 from liverfsm.clock import Clock, WallClock
 from liverfsm.drivers.base import Calibration, ForceHold, ProtectiveStop, RobotTick, SafetyStatus
 from liverfsm.drivers.sim.trajectory import linear_path_length_mm, linear_profile, trapezoid_duration_s
-from liverfsm.geometry import T_from_ur_pose, rotvec_from_matrix, ur_pose_from_T
+from liverfsm.geometry import T_from_ur_pose, checked_pose, rotvec_from_matrix, ur_pose_from_T
 from liverfsm.watchdog import Trip, Watchdogs
 
 log = logging.getLogger(__name__)
@@ -443,7 +443,7 @@ class UR5eRobot:
         hold_force: ForceHold | None = None,
     ) -> None:
         """moveL to the pose (asynchronous, polled at the RTDE rate); with ``hold_force`` a servoL stream."""
-        T_goal = _checked_pose(T_base_from_tcp)
+        T_goal = checked_pose(T_base_from_tcp)
         self._check_motion(speed_mm_s, accel_mm_s2)
         self._begin()
         if hold_force is not None:
@@ -627,16 +627,6 @@ class UR5eRobot:
     def _poll_raw(self) -> None:
         self._state_event.clear()
         self._state_event.wait(4 * self._period)
-
-
-def _checked_pose(T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError("a pose must be a finite 4x4 matrix")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError("a pose's rotation must be orthonormal and right-handed")
-    return T
 
 
 def rotation_error_rad(T_a: np.ndarray, T_b: np.ndarray) -> float:

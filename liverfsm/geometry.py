@@ -40,6 +40,17 @@ def rot_z(angle_rad: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)
 
 
+def checked_pose(T: np.ndarray) -> np.ndarray:
+    """A float 4x4 rigid pose, or ValueError: what drivers accept before they move anything."""
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError("a pose must be a finite 4x4 matrix")
+    R = T[:3, :3]
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise ValueError("a pose's rotation must be orthonormal and right-handed")
+    return T
+
+
 def invert(T: np.ndarray) -> np.ndarray:
     """Inverse of a rigid transform (exact, no general matrix inverse)."""
     R, t = T[:3, :3], T[:3, 3]

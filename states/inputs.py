@@ -88,34 +88,11 @@ def _from_backend(resources: Any, key: str) -> Any:
     return defaults[key]
 
 
-class CtInput(Input):
-    """The patient's CT (HU), used for review and the surface baseline."""
+class ImageInput(Input):
+    """A volume from a file (or DICOM folder), or the backend's; checked for a sane 3D geometry."""
 
     Spec: ClassVar[type[BaseModel]] = ImageSpec
-    description = "CT volume (file or DICOM folder, or the backend's)"
-
-    @classmethod
-    def preflight(cls, spec: BaseModel, base_dir: str) -> list[str]:
-        assert isinstance(spec, ImageSpec)
-        if spec.backend:
-            return []
-        path = _resolve(base_dir, spec.file or "")
-        reader, problems = _read_info(path)
-        if reader is not None:
-            problems += _geometry_problems(path, reader.GetSize(), reader.GetSpacing(), reader.GetDirection())
-        return problems
-
-    @classmethod
-    def load(cls, spec: BaseModel, base_dir: str, resources: Any, loaded: dict[str, Any]) -> Any:
-        assert isinstance(spec, ImageSpec)
-        return _from_backend(resources, "ct") if spec.backend else read_image(_resolve(base_dir, spec.file or ""))
-
-
-class HVLabelInput(Input):
-    """The HV annotation on the CT grid (labels 1 IVC, 2 RHV, 3 MHV, 4 LHV; 5 portal vein)."""
-
-    Spec: ClassVar[type[BaseModel]] = ImageSpec
-    description = "hepatic-vein label map (file, or the backend's)"
+    key: ClassVar[str] = ""
 
     @classmethod
     def preflight(cls, spec: BaseModel, base_dir: str) -> list[str]:
@@ -126,21 +103,45 @@ class HVLabelInput(Input):
         reader, problems = _read_info(path)
         if reader is None or problems:
             return problems
-        problems += _geometry_problems(path, reader.GetSize(), reader.GetSpacing(), reader.GetDirection())
-        if problems:
-            return problems
-        arr = sitk.GetArrayViewFromImage(read_image(path))
-        if not np.isin(arr, HV_LABELS).any():
-            problems.append(f"{path}: label map has no hepatic-vein voxels (labels {', '.join(map(str, HV_LABELS))})")
-        return problems
+        problems = _geometry_problems(path, reader.GetSize(), reader.GetSpacing(), reader.GetDirection())
+        return problems or cls.check(read_image(path) if cls.needs_voxels else None, str(path))
+
+    needs_voxels: ClassVar[bool] = False
+
+    @classmethod
+    def check(cls, image: sitk.Image | None, where: str) -> list[str]:
+        """Content checks beyond the geometry (empty: fine)."""
+        return []
 
     @classmethod
     def load(cls, spec: BaseModel, base_dir: str, resources: Any, loaded: dict[str, Any]) -> Any:
         assert isinstance(spec, ImageSpec)
-        image = _from_backend(resources, "hv_label") if spec.backend else read_image(_resolve(base_dir, spec.file or ""))
-        if not np.isin(sitk.GetArrayViewFromImage(image), HV_LABELS).any():
-            raise ValueError("the HV label map has no hepatic-vein voxels")
+        image = _from_backend(resources, cls.key) if spec.backend else read_image(_resolve(base_dir, spec.file or ""))
+        problems = cls.check(image, "the backend's image" if spec.backend else str(spec.file))
+        if problems:
+            raise ValueError(problems[0])
         return image
+
+
+class CtInput(ImageInput):
+    """The patient's CT (HU), used for review and the surface baseline."""
+
+    key = "ct"
+    description = "CT volume (file or DICOM folder, or the backend's)"
+
+
+class HVLabelInput(ImageInput):
+    """The HV annotation on the CT grid (labels 1 IVC, 2 RHV, 3 MHV, 4 LHV; 5 portal vein)."""
+
+    key = "hv_label"
+    needs_voxels = True
+    description = "hepatic-vein label map (file, or the backend's)"
+
+    @classmethod
+    def check(cls, image: sitk.Image | None, where: str) -> list[str]:
+        if image is not None and not np.isin(sitk.GetArrayViewFromImage(image), HV_LABELS).any():
+            return [f"{where}: label map has no hepatic-vein voxels (labels {', '.join(map(str, HV_LABELS))})"]
+        return []
 
 
 class TargetsSpec(BaseModel):

@@ -31,7 +31,7 @@ from liverfsm.clock import VirtualClock
 from liverfsm.drivers.base import ForceHold, ProtectiveStop, RobotTick, SafetyStatus
 from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S, SAFETY_CAPS, SafetyCaps
 from liverfsm.drivers.sim.trajectory import linear_path_length_mm, trapezoid_arc_mm
-from liverfsm.geometry import invert, matrix_from_rotvec, rotvec_from_matrix
+from liverfsm.geometry import checked_pose, invert, matrix_from_rotvec, rotvec_from_matrix
 from liverfsm.watchdog import Watchdogs
 
 
@@ -367,7 +367,7 @@ class SimRobot:
         the pose the TCP already has presses to the target force where it stands. The
         corrections stay applied after the move (``tcp_pose`` reports them).
         """
-        T_goal = _checked_pose(T_base_from_tcp)
+        T_goal = checked_pose(T_base_from_tcp)
         self._check_motion(speed_mm_s, accel_mm_s2, in_contact=hold_force is not None or self._touching())
         self._begin()
         T_start = self.arm.pose()
@@ -574,11 +574,3 @@ class SimRobot:
             raise ValueError(f"acceleration {accel_mm_s2} mm/s^2 outside (0, {p.max_accel_mm_s2}]")
 
 
-def _checked_pose(T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise ValueError("a pose must be a finite 4x4 matrix")
-    R = T[:3, :3]
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise ValueError("a pose's rotation must be orthonormal and right-handed")
-    return T
