@@ -87,7 +87,10 @@ def load_document(path: str | Path) -> Document:
         text = Path(path).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise SourceError([Problem(text_path, "", "file not found")]) from None
-    except (OSError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:
+        line = exc.object[: exc.start].count(b"\n") + 1
+        raise SourceError([Problem(f"{text_path}:{line}", "", f"not UTF-8 text (byte {exc.object[exc.start]:#04x})")]) from None
+    except OSError as exc:
         raise SourceError([Problem(text_path, "", f"cannot read: {exc}")]) from None
     return parse_document(text, text_path)
 
@@ -104,22 +107,50 @@ def parse_document(text: str, name: str) -> Document:
     except yaml.YAMLError as exc:
         raise SourceError([Problem(f"{name}:1", "", f"YAML error: {exc}")]) from None
     lines: dict[Path_, int] = {}
+    problems: list[Problem] = []
     if node is not None:
-        _walk(node, (), lines)
+        _walk(node, (), lines, name, problems, set(), set())
+    if problems:
+        raise SourceError(problems)
     return Document(name, data if data is not None else {}, lines)
 
 
-def _walk(node: yaml.Node, path: Path_, lines: dict[Path_, int]) -> None:
+def _walk(
+    node: yaml.Node, path: Path_, lines: dict[Path_, int], name: str, problems: list[Problem], open_: set[int], done: set[int]
+) -> None:
+    """Record each key path's line; a key given twice and an alias that contains itself are errors.
+
+    YAML would keep the last of two equal keys silently (a second ``Contact:`` replaces the
+    first), and a recursive alias would recurse forever. A node reached again through an
+    alias is walked once: its paths under the alias point at the alias's line.
+    """
     lines.setdefault(path, node.start_mark.line + 1)
+    if id(node) in open_:
+        problems.append(Problem(f"{name}:{node.start_mark.line + 1}", dotted(path), "YAML alias refers to itself"))
+        return
+    if id(node) in done:
+        return
+    open_.add(id(node))
     if isinstance(node, yaml.MappingNode):
+        first: dict[Any, int] = {}
         for key_node, value_node in node.value:
-            key = load_yaml(yaml.serialize(key_node))
+            try:
+                key = load_yaml(yaml.serialize(key_node))
+                hash(key)
+            except (yaml.YAMLError, TypeError):
+                key = key_node.start_mark.line + 1, key_node.start_mark.column  # unhashable key: load_yaml says why
             child = (*path, key)
-            lines[child] = key_node.start_mark.line + 1
-            _walk(value_node, child, lines)
+            line = key_node.start_mark.line + 1
+            if key in first:
+                problems.append(Problem(f"{name}:{line}", dotted(child), f"duplicate key (first given at line {first[key]})"))
+            first.setdefault(key, line)
+            lines[child] = line
+            _walk(value_node, child, lines, name, problems, open_, done)
     elif isinstance(node, yaml.SequenceNode):
         for i, item in enumerate(node.value):
-            _walk(item, (*path, i), lines)
+            _walk(item, (*path, i), lines, name, problems, open_, done)
+    open_.discard(id(node))
+    done.add(id(node))
 
 
 def parse_override(text: str) -> tuple[Path_, Any]:
