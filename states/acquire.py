@@ -19,6 +19,7 @@ from liverfsm.context import Context
 from liverfsm.geometry import probe_down_pose
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import MotionParams, move_on_body, rig_of, settled_frame
+from liverfsm.states.recording import liver_recording
 from liverfsm.vision.segment import make_segmenter
 from liverfsm.vision.volume import stack_masks
 
@@ -61,6 +62,7 @@ class Acquire(State):
     def run(self, ctx: Context) -> str:
         p: AcquireParams = self.params  # type: ignore[assignment]
         rig = rig_of(ctx)
+        rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "full")
         centre = np.asarray(ctx.get("p_branch"), dtype=float)
         xs = centre[0] + np.linspace(-p.length_mm / 2, p.length_mm / 2, p.n_frames)
@@ -79,11 +81,13 @@ class Acquire(State):
             area = int(mask.sum())
             collapsed = p.collapse_area_px > 0 and seen_hv and area < p.collapse_area_px
             if dark or collapsed:
+                ctx.log(f"frame at x {x - centre[0]:+.1f} mm not kept ({'dark' if dark else 'HV collapsed'})", level="DEBUG")
                 if kept_x:  # the far side: stop here
                     stopped.append(f"+x side at {x - centre[0]:+.1f} mm ({'off the body' if dark else 'HV collapsed'})")
                     break
                 continue  # the near side: not on the body yet
             seen_hv = seen_hv or area >= max(1, p.collapse_area_px)
+            rec.us_frame(frame, mask)  # one frame and one mask per slice of H_US
             masks.append(mask)
             images.append(frame.image)
             kept_x.append(float(x))
@@ -99,6 +103,7 @@ class Acquire(State):
         poses = [probe_down_pose(np.array([x, centre[1], z])) for x in kept_x]
         h_us = stack_masks(np.stack(masks), poses, frame.spacing_mm)
         ctx.set("h_us", h_us)
+        rec.h_us(h_us)
         ctx.set("acquired_frames", np.stack(images))
         ctx.set(
             "acquisition",

@@ -16,6 +16,7 @@ from pydantic import Field
 from liverfsm.context import Context
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import MotionParams, column_direction, mask_centre_col, move_on_body, probe_position, rig_of, settled_frame
+from liverfsm.states.recording import liver_recording
 from liverfsm.vision.segment import largest_component, make_segmenter
 
 
@@ -41,15 +42,18 @@ class Centralize(State):
     def run(self, ctx: Context) -> str:
         p: CentralizeParams = self.params  # type: ignore[assignment]
         rig = rig_of(ctx)
+        rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "branch")
         for i in range(p.max_iterations + 1):
             frame = settled_frame(rig, p.motion)
             mask = largest_component(segmenter.segment(frame.image))
             centre = mask_centre_col(mask)
+            rec.us_frame(frame, mask)
             if centre is None or int(mask.sum()) < p.lost_area_px:
                 ctx.log(f"HV lost after {i} moves (area {int(mask.sum())} px)", level="WARN")
                 return "lost"
             offset_px = centre - (frame.image.shape[1] - 1) / 2.0
+            rec.centring(offset_px, p.tolerance_px)
             if abs(offset_px) <= p.tolerance_px:
                 ctx.set("p_branch", probe_position(rig))
                 ctx.log(f"centred after {i} moves (offset {offset_px:+.1f} px)")

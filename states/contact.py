@@ -19,6 +19,7 @@ from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S
 from liverfsm.geometry import apply, probe_down_pose
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import ContactLost, PressParams, probe_position, rig_of, touch_down
+from liverfsm.states.recording import liver_recording
 
 HSV = tuple[int, int, int]
 
@@ -89,6 +90,7 @@ class Contact(State):
     def run(self, ctx: Context) -> str:
         p: ContactParams = self.params  # type: ignore[assignment]
         rig = rig_of(ctx)
+        rec = liver_recording(ctx)
         robot = rig.robot
         fast = (p.approach_speed_mm_s, p.approach_accel_mm_s2)
         robot.move_linear(probe_down_pose(np.array(p.camera_position_mm)), *fast)
@@ -96,6 +98,7 @@ class Contact(State):
         mask = body_mask(frame.rgb, p.hsv_low, p.hsv_high)
         n_body = int(mask.sum())
         ctx.log(f"body pixels: {n_body}")
+        rec.camera(frame, mask)
         if n_body < p.min_body_px:
             return "no_body"
         try:
@@ -103,6 +106,7 @@ class Contact(State):
         except ValueError as exc:
             ctx.log(str(exc), level="WARN")
             return "no_body"
+        rec.pick(frame, uv, point)
         hover = probe_down_pose(point + np.array([0.0, 0.0, p.hover_mm]))
         robot.move_linear(hover, *fast)
         try:
@@ -123,5 +127,6 @@ class Contact(State):
                 press_steps=steps,
             ),
         )
+        rec.contact(probe_position(rig), force)
         ctx.log(f"contact at {np.round(probe_position(rig), 1).tolist()} with {force:.2f} N after {steps} steps")
         return "done"

@@ -16,6 +16,7 @@ from pydantic import BaseModel, Field
 from liverfsm.context import Context
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import MotionParams, move_on_body, probe_position, rig_of, settled_frame
+from liverfsm.states.recording import liver_recording
 from liverfsm.vision.segment import largest_component, make_segmenter
 
 
@@ -73,6 +74,7 @@ class HVSearch(State):
     def run(self, ctx: Context) -> str:
         p: HVSearchParams = self.params  # type: ignore[assignment]
         rig = rig_of(ctx)
+        rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "branch")
         p0 = np.asarray(ctx.get("contact").p0_mm)
         offsets = search_offsets(p.pattern, p.step_mm, p.extent_lr_mm, p.extent_is_mm)
@@ -81,6 +83,8 @@ class HVSearch(State):
             frame = settled_frame(rig, p.motion)
             mask = largest_component(segmenter.segment(frame.image))
             area = int(mask.sum())
+            rec.us_frame(frame, mask)
+            rec.hv_area(area, p.area_threshold_px)
             ctx.log(f"waypoint {i} ({dx:+.0f}, {dy:+.0f}) mm: HV area {area} px (epsilon_0 {p.area_threshold_px})", level="DEBUG")
             if area >= p.area_threshold_px:
                 ctx.set("hv_hit", HVHit(position_mm=probe_position(rig).tolist(), area_px=area, waypoint=i, waypoints_tried=i + 1))

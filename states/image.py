@@ -18,6 +18,7 @@ from liverfsm.context import Context
 from liverfsm.geometry import T_probe_from_image, apply, invert
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import MotionParams, move_on_body, rig_of, settled_frame, true_probe_pose
+from liverfsm.states.recording import liver_recording
 
 FOUND_WITHIN_MM = 0.5
 
@@ -64,6 +65,7 @@ class Image(State):
     def run(self, ctx: Context) -> str:
         p: ImageParams = self.params  # type: ignore[assignment]
         rig = rig_of(ctx)
+        rec = liver_recording(ctx)
         truth = rig.truth
         run_dir = ctx.recorder.run_dir if ctx.recorder is not None else None
         n = int(round(2 * p.eps_mm / p.step_mm)) + 1
@@ -80,6 +82,7 @@ class Image(State):
                 offset = -p.eps_mm + k * p.step_mm
                 move_on_body(rig, r[0] + offset, r[1], p.motion)
                 frame = settled_frame(rig, p.motion)
+                rec.us_frame(frame, None)  # imaged, not segmented
                 entry = {"k": k, "offset_mm": offset, "t_s": frame.t_s, "T_base_from_probe": frame.T_base_from_probe.tolist(), "force_n": frame.force_n}
                 if folder is not None:
                     name = f"{k:02d}_{offset:+05.1f}mm.png"

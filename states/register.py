@@ -19,6 +19,7 @@ from pydantic import Field
 from liverfsm.context import Context
 from liverfsm.geometry import apply
 from liverfsm.plugin import State, StateParams
+from liverfsm.states.recording import liver_recording
 from liverfsm.vision.register import RegistrationResult, best_settings, paper_settings, register
 from liverfsm.vision.volume import hv_volume_from_labels
 
@@ -46,14 +47,14 @@ class Register(State):
 
     def run(self, ctx: Context) -> str:
         p: RegisterParams = self.params  # type: ignore[assignment]
+        rec = liver_recording(ctx)
         settings = best_settings() if p.method == "best" else paper_settings()
         if ctx.attempt > 1 and p.method == "best":
             shift = p.retry_yaw_offset_deg * (ctx.attempt - 1)
             settings = settings.model_copy(update={"yaw_starts_deg": [y + shift for y in settings.yaw_starts_deg], "seed": ctx.attempt})
         ctx.check()
-        result: RegistrationResult = register(
-            ctx.get("h_us"), hv_volume_from_labels(ctx.get("hv_label")), settings, R_base_from_ct_prior=np.asarray(p.R_base_from_ct)
-        )
+        hv = hv_volume_from_labels(ctx.get("hv_label"))
+        result: RegistrationResult = register(ctx.get("h_us"), hv, settings, R_base_from_ct_prior=np.asarray(p.R_base_from_ct))
         ctx.check()
         ctx.set("registration", result)
         ctx.log(
@@ -61,6 +62,8 @@ class Register(State):
             f"quality {result.quality:.2f}, {result.wall_time_s:.1f} s"
         )
         self._report(ctx, result)
+        targets = np.asarray(ctx.get("targets"), dtype=float) if "targets" in ctx else None
+        rec.registration(result, hv, np.asarray(p.R_base_from_ct), targets, getattr(ctx.resources, "truth", None))
         if result.quality < p.min_quality:
             ctx.log(f"poor fit: quality {result.quality:.2f} < {p.min_quality}", level="WARN")
             return "poor_fit"

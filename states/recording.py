@@ -1,0 +1,404 @@
+"""What the liver states record to rerun, where it goes, and the layout a reviewer opens.
+
+The point of a recording is to put the ultrasound image where it was in the body: each US
+frame is logged under the probe pose it was captured at, on a metric image plane (a pinhole
+whose image plane is the probe's y-z plane at the pixel spacing), beside the CT's hepatic
+veins before and after registration and the targets. Everything is in the robot base frame,
+millimetres. Time lines: ``mission_time`` (mission clock, virtual on the sim), ``step``
+(events.jsonl sequence) and ``frame`` (one per US or camera frame logged).
+
+Entity layout::
+
+    world/robot/tcp                 Transform3D, TCP position at 50 Hz from the control ticks (a point marks it)
+    world/robot/trajectory          LineStrips3D, the TCP path so far (points >= 1 mm apart)
+    world/probe                     Transform3D, T_base_from_probe of the current US frame
+    world/probe/us                  Transform3D + Pinhole: the metric image plane in the probe frame
+    world/probe/us/image            EncodedImage (JPEG), every US frame a state reads
+    world/probe/us/mask             SegmentationImage, its HV mask (cleared for frames no state segments)
+    world/camera                    Transform3D + Pinhole of the RGB-D camera at capture
+    world/camera/rgb                EncodedImage (JPEG)
+    world/camera/depth              DepthImage (uint16 mm)
+    world/camera/body_mask          SegmentationImage, the body region
+    world/camera/contact_px         Points2D, the body centroid in the image
+    world/contact/body_point        Points3D, the centroid deprojected (base frame)
+    world/contact/p0                Points3D, probe tip at the target force
+    world/h_us                      Points3D, H_US vessel voxels (decimated)
+    world/registration/before       Transform3D, T_base_from_ct from the centroids and orientation prior only
+    world/registration/before/hv    Points3D, the CT HV annotation (CT mm) under it
+    world/ct                        Transform3D, T_base_from_ct after registration
+    world/ct/hv                     Points3D, the CT HV annotation (CT mm, decimated)
+    world/ct/targets                Points3D, the targets in CT mm
+    world/targets/g_hat             Points3D, registration's target estimates (base)
+    world/targets/estimate          Points3D, slice-matched estimates r (base)
+    world/targets/truth             Points3D, the sim's true target positions
+    plots/force/contact             Scalars, |F| in N: the peak of each 20 ms window, so no spike is decimated away
+    plots/force/limit               Scalars, the force watchdog's limit
+    plots/hv_search/area            Scalars, HV area per waypoint (px)
+    plots/hv_search/epsilon_0       Scalars, the area that counts as found
+    plots/centralize/offset_px      Scalars, branching point offset from the image centre
+    plots/slice_match/target_NN     BarChart, score per candidate (abscissa: x or offset, mm)
+    registration/metrics            TextDocument, before/after overlap, quality, TRE on the sim
+    mission/graph, mission/state, mission/log   the engine's (graph, current state, text log with levels)
+
+States call :func:`liver_recording` once and then its methods; without recording every call
+is a cheap no-op.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import SimpleITK as sitk
+
+from liverfsm.blueprint import mission_views, state_log_view
+from liverfsm.context import Context
+from liverfsm.drivers.base import RgbdFrame, Rig, RobotTick, UsFrame
+from liverfsm.geometry import T_probe_from_image, apply
+from liverfsm.record import RunRecorder
+from liverfsm.watchdog import Monitor, Trip
+
+JPEG_QUALITY = 85
+TELEMETRY_HZ = 50.0
+FLUSH_S = 1.0
+TRAJECTORY_STEP_MM = 1.0
+MAX_POINTS = 20000
+US_PLANE_OFFSET_MM = 5.0  # pinhole apex this far off the image plane: a thin frame around the image
+
+US = "world/probe/us"
+CAMERA = "world/camera"
+HV_CLASS = rr.AnnotationInfo(id=1, label="hepatic vein", color=(40, 160, 255))
+BODY_CLASS = rr.AnnotationInfo(id=1, label="body", color=(255, 140, 0))
+BACKGROUND = rr.AnnotationInfo(id=0, label="background", color=(0, 0, 0, 0))
+
+
+def T_probe_from_plane(shape: tuple[int, int], spacing_mm: tuple[float, float], offset_mm: float = US_PLANE_OFFSET_MM) -> np.ndarray:
+    """The pinhole's frame for a US image: its image plane (z = offset) is the probe's y-z plane.
+
+    With focal lengths offset/spacing and the principal point at 0, the pixel centre
+    (col + 0.5, row + 0.5) lands where :func:`T_probe_from_image` puts pixel (col, row). The
+    pinhole looks along -probe x from offset mm on the +x side (a proper rotation: no mirror).
+    """
+    cols = shape[1]
+    T = np.eye(4)
+    T[:3, :3] = [[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+    T[0, 3] = offset_mm
+    T[1, 3] = cols / 2.0 * spacing_mm[1]
+    return T
+
+
+def us_pinhole(shape: tuple[int, int], spacing_mm: tuple[float, float], offset_mm: float = US_PLANE_OFFSET_MM) -> rr.Pinhole:
+    rows, cols = shape
+    return rr.Pinhole(
+        focal_length=[offset_mm / spacing_mm[1], offset_mm / spacing_mm[0]],
+        principal_point=[0.0, 0.0],
+        width=cols,
+        height=rows,
+        image_plane_distance=offset_mm,
+        line_width=0.5,
+    )
+
+
+def transform(T: np.ndarray) -> rr.Transform3D:
+    T = np.asarray(T, dtype=float)
+    return rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3])
+
+
+def jpeg(image: np.ndarray, quality: int = JPEG_QUALITY) -> rr.EncodedImage:
+    """A JPEG EncodedImage of a grey or RGB uint8 image (about a tenth of the raw size)."""
+    img = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
+    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img, dtype=np.uint8), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ValueError("JPEG encoding failed")
+    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg")
+
+
+def decimate(points: np.ndarray, limit: int = MAX_POINTS) -> np.ndarray:
+    """Every k-th point so that at most ``limit`` remain (deterministic)."""
+    k = max(1, int(math.ceil(len(points) / limit)))
+    return points[::k]
+
+
+def mask_points_mm(image: sitk.Image, limit: int = MAX_POINTS) -> np.ndarray:
+    """Physical positions (mm) of an image's non-zero voxels, decimated to ``limit``."""
+    idx = np.argwhere(sitk.GetArrayViewFromImage(image) > 0)[:, ::-1].astype(float)  # (x, y, z) indices
+    idx = decimate(idx, limit)
+    direction = np.asarray(image.GetDirection(), dtype=float).reshape(3, 3)
+    spacing = np.asarray(image.GetSpacing(), dtype=float)
+    return np.asarray(image.GetOrigin(), dtype=float) + (idx * spacing) @ direction.T
+
+
+class Telemetry(Monitor):
+    """A monitor that never trips: it records the robot's ticks at ``rate_hz`` instead of 500 Hz.
+
+    Per tick it keeps the force norm's peak (the same norm the force watchdog checks); each
+    period it keeps one sample (TCP, peak) and every ``flush_s`` it sends them as columns. A
+    tick over ``limit_n`` is kept and sent at once, so the tick that trips the force watchdog
+    is in the recording even though the motion stops right after it.
+    """
+
+    def __init__(self, recorder: RunRecorder, limit_n: float | None, rate_hz: float = TELEMETRY_HZ, flush_s: float = FLUSH_S) -> None:
+        super().__init__("telemetry", None)  # type: ignore[arg-type]
+        self.recorder = recorder
+        self.limit_n = limit_n
+        self.period_s = 1.0 / rate_hz
+        self.flush_s = flush_s
+        self._lock = threading.Lock()
+        self._t: list[float] = []
+        self._tcp: list[list[float]] = []
+        self._force: list[float] = []
+        self._peak = 0.0
+        self._next_t = -math.inf
+        self._flushed_t = -math.inf
+        self._path: list[list[float]] = []
+
+    def check(self, sample: Any) -> Trip | None:
+        if type(sample) is not RobotTick:
+            return None
+        f0, f1, f2 = sample.force_n.tolist()
+        norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+        over = self.limit_n is not None and norm > self.limit_n
+        with self._lock:
+            if norm > self._peak:
+                self._peak = norm
+            t = sample.t_s
+            if t < self._next_t and not over:
+                return None
+            self._t.append(t)
+            self._tcp.append(sample.tcp_mm.tolist())
+            self._force.append(self._peak)
+            self._peak = 0.0
+            self._next_t = t + self.period_s
+            batch = self._take() if over or t - self._flushed_t >= self.flush_s else None
+        if batch is not None:
+            self._send(*batch)
+        return None
+
+    def flush(self) -> None:
+        with self._lock:
+            batch = self._take()
+        if batch is not None:
+            self._send(*batch)
+
+    def _take(self) -> tuple[list[float], np.ndarray, list[float], list[list[float]] | None] | None:
+        """Empty the buffer (under the lock); the path too if it grew. Sent outside the lock."""
+        if not self._t:
+            return None
+        t, tcp, force = self._t, np.asarray(self._tcp, dtype=float), self._force
+        self._t, self._tcp, self._force = [], [], []
+        self._flushed_t = t[-1]
+        grew = False
+        for p in tcp.tolist():
+            if not self._path or math.dist(p, self._path[-1]) >= TRAJECTORY_STEP_MM:
+                self._path.append(p)
+                grew = True
+        return t, tcp, force, (list(self._path) if grew and len(self._path) > 1 else None)
+
+    def _send(self, t: list[float], tcp: np.ndarray, force: list[float], path: list[list[float]] | None) -> None:
+        r = self.recorder
+        r.send_columns("world/robot/tcp", t, rr.Transform3D.columns(translation=tcp))
+        r.send_columns("plots/force/contact", t, rr.Scalars.columns(scalars=force))
+        if self.limit_n is not None:
+            r.send_columns("plots/force/limit", [t[0], t[-1]], rr.Scalars.columns(scalars=[self.limit_n] * 2))
+        if path is not None:
+            r.log("world/robot/trajectory", rr.LineStrips3D([path], radii=0.4, colors=(230, 230, 80)), t_s=t[-1])
+
+
+def force_limit_n(monitors: Sequence[Monitor]) -> float | None:
+    """The force watchdog's limit, from whichever monitor has a ``max_force_n`` param."""
+    for m in monitors:
+        limit = getattr(m.params, "max_force_n", None)
+        if limit is not None:
+            return float(limit)
+    return None
+
+
+def liver_blueprint() -> rrb.Blueprint:
+    """Opening run.rrd: the 3D scene, the US frame with its mask, the camera, the force plot, the state log."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="scene (base frame, mm)"),
+            rrb.Vertical(
+                rrb.Horizontal(
+                    rrb.Spatial2DView(origin=US, name="ultrasound + HV mask"),
+                    rrb.Spatial2DView(origin=CAMERA, name="camera"),
+                ),
+                rrb.Tabs(
+                    rrb.TimeSeriesView(origin="plots/force", name="force (N)"),
+                    rrb.TimeSeriesView(origin="plots/hv_search", name="HV area vs epsilon_0"),
+                    rrb.TimeSeriesView(origin="plots/centralize", name="centring offset"),
+                    rrb.BarChartView(origin="plots/slice_match", name="slice-match scores"),
+                    rrb.TextDocumentView(origin="registration", name="registration"),
+                ),
+                rrb.Horizontal(state_log_view(), rrb.Tabs(*mission_views()), column_shares=[3, 2]),
+                row_shares=[4, 3, 3],
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="mission_time"),
+        collapse_panels=True,
+    )
+
+
+class LiverRecording:
+    """The liver mission's logger of one run (made once per run by :func:`liver_recording`)."""
+
+    def __init__(self, recorder: RunRecorder | None, rig: Rig | None) -> None:
+        self.recorder = recorder
+        self.on = recorder is not None and recorder.recording
+        self._us_geometry: tuple[tuple[int, int], tuple[float, float]] | None = None
+        self.telemetry: Telemetry | None = None
+        if not self.on:
+            return
+        r = recorder
+        assert r is not None
+        r.send_blueprint(liver_blueprint())
+        r.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        r.log(US, rr.AnnotationContext([BACKGROUND, HV_CLASS]), static=True)
+        r.log(CAMERA, rr.AnnotationContext([BACKGROUND, BODY_CLASS]), static=True)
+        r.log("world/robot/tcp", rr.Points3D([[0.0, 0.0, 0.0]], radii=3.0, colors=(255, 60, 60), labels=["TCP"]), static=True)
+        r.log("plots/force/contact", rr.SeriesLines(names="|F| (N)", colors=(230, 80, 60)), static=True)
+        r.log("plots/force/limit", rr.SeriesLines(names="watchdog limit", colors=(255, 0, 0), widths=2.0), static=True)
+        r.log("plots/hv_search/area", rr.SeriesPoints(names="HV area (px)", colors=(40, 160, 255)), static=True)
+        r.log("plots/hv_search/epsilon_0", rr.SeriesLines(names="epsilon_0", colors=(255, 0, 0)), static=True)
+        watchdogs = getattr(getattr(rig, "robot", None), "watchdogs", None)
+        if watchdogs is not None:
+            self.telemetry = Telemetry(r, force_limit_n(watchdogs.monitors))
+            watchdogs.monitors.insert(0, self.telemetry)  # first: it sees the tick that trips
+            r.on_close(self.telemetry.flush)
+
+    # -- frames -----------------------------------------------------------------------------
+    def us_frame(self, frame: UsFrame, mask: np.ndarray | None) -> None:
+        """One US frame on its image plane in 3D, with its HV mask (None: this frame is not segmented)."""
+        if not self.on:
+            return
+        r = self.recorder
+        assert r is not None
+        if self.telemetry is not None:
+            self.telemetry.flush()  # the TCP path up to this frame first
+        geometry = (tuple(frame.image.shape[:2]), tuple(frame.spacing_mm))
+        if geometry != self._us_geometry:
+            self._us_geometry = geometry  # type: ignore[assignment]
+            shape, spacing = geometry
+            r.log(US, transform(T_probe_from_plane(shape, spacing)), static=True)  # type: ignore[arg-type]
+            r.log(US, us_pinhole(shape, spacing), static=True)  # type: ignore[arg-type]
+        r.next_frame()
+        t = frame.t_s
+        r.log("world/probe", transform(frame.T_base_from_probe), t_s=t)
+        r.log(f"{US}/image", jpeg(frame.image), t_s=t)
+        if mask is None:
+            r.log(f"{US}/mask", rr.Clear(recursive=False), t_s=t)
+        else:
+            r.log(f"{US}/mask", rr.SegmentationImage(np.asarray(mask, dtype=np.uint8), opacity=0.45), t_s=t)
+
+    def camera(self, frame: RgbdFrame, mask: np.ndarray) -> None:
+        """The camera view: colour, depth and the body mask, on the camera's pinhole in 3D."""
+        if not self.on:
+            return
+        r = self.recorder
+        assert r is not None
+        k = frame.intrinsics
+        r.next_frame()
+        t = frame.t_s
+        r.log(CAMERA, transform(frame.T_base_from_camera), t_s=t)
+        r.log(CAMERA, rr.Pinhole(focal_length=[k.fx, k.fy], principal_point=[k.cx, k.cy], width=k.width, height=k.height, image_plane_distance=60.0), t_s=t)
+        r.log(f"{CAMERA}/rgb", jpeg(frame.rgb), t_s=t)
+        r.log(f"{CAMERA}/depth", rr.DepthImage(np.clip(frame.depth_mm, 0, 65535).astype(np.uint16), meter=1000.0), t_s=t)
+        r.log(f"{CAMERA}/body_mask", rr.SegmentationImage(np.asarray(mask, dtype=np.uint8), opacity=0.35), t_s=t)
+
+    def pick(self, frame: RgbdFrame, uv: tuple[float, float], point_mm: np.ndarray) -> None:
+        """The body centroid picked in the camera image and deprojected to the base frame."""
+        if not self.on:
+            return
+        r = self.recorder
+        assert r is not None
+        r.log(f"{CAMERA}/contact_px", rr.Points2D([uv], radii=4.0, colors=(0, 255, 0), labels=["body centroid"]), t_s=frame.t_s)
+        r.log("world/contact/body_point", rr.Points3D([point_mm], radii=3.0, colors=(0, 255, 0), labels=["body centroid"]), t_s=frame.t_s)
+
+    def contact(self, p0_mm: Sequence[float], force_n: float) -> None:
+        if self.on:
+            self.recorder.log("world/contact/p0", rr.Points3D([p0_mm], radii=3.0, colors=(0, 200, 255), labels=[f"p0 {force_n:.1f} N"]))  # type: ignore[union-attr]
+
+    # -- per-state numbers ------------------------------------------------------------------
+    def hv_area(self, area_px: int, epsilon_0_px: int) -> None:
+        if self.on:
+            r = self.recorder
+            r.log("plots/hv_search/area", rr.Scalars(float(area_px)))  # type: ignore[union-attr]
+            r.log("plots/hv_search/epsilon_0", rr.Scalars(float(epsilon_0_px)))  # type: ignore[union-attr]
+
+    def centring(self, offset_px: float, tolerance_px: float) -> None:
+        if self.on:
+            r = self.recorder
+            r.log("plots/centralize/offset_px", rr.Scalars(float(offset_px)))  # type: ignore[union-attr]
+            r.log("plots/centralize/tolerance_px", rr.Scalars(float(tolerance_px)))  # type: ignore[union-attr]
+
+    def h_us(self, image: sitk.Image) -> None:
+        if self.on:
+            self.recorder.log("world/h_us", rr.Points3D(mask_points_mm(image), radii=0.35, colors=(40, 160, 255)))  # type: ignore[union-attr]
+
+    def registration(self, result: Any, hv: sitk.Image, R_base_from_ct_prior: np.ndarray, targets_ct: np.ndarray | None, truth: Any = None) -> None:
+        """The CT HV in the base frame before (centroids + prior) and after registration, and the metrics.
+
+        ``result`` is a :class:`liverfsm.vision.register.RegistrationResult`; "before" is the
+        mapping its before-overlap is measured at (H' = H_US moved onto the CT centroid, prior
+        orientation only).
+        """
+        if not self.on:
+            return
+        r = self.recorder
+        assert r is not None
+        g_us, g_ct = np.asarray(result.g_us_mm, dtype=float), np.asarray(result.g_ct_mm, dtype=float)
+        R = np.asarray(R_base_from_ct_prior, dtype=float)[:3, :3]
+        T_before = np.eye(4)
+        T_before[:3, :3] = R
+        T_before[:3, 3] = g_us - R @ g_ct
+        points = mask_points_mm(hv)
+        r.log("world/registration/before", transform(T_before))
+        r.log("world/registration/before/hv", rr.Points3D(points, radii=0.35, colors=(200, 200, 200, 90)))
+        r.log("world/ct", transform(result.T()))
+        r.log("world/ct/hv", rr.Points3D(points, radii=0.35, colors=(255, 90, 200)))
+        if targets_ct is not None and len(targets_ct):
+            labels = [f"target {i}" for i in range(len(targets_ct))]
+            r.log("world/ct/targets", rr.Points3D(targets_ct, radii=2.0, colors=(255, 255, 0), labels=labels))
+            r.log("world/targets/g_hat", rr.Points3D(apply(result.T(), targets_ct), radii=2.0, colors=(255, 160, 0), labels=labels))
+            if truth is not None:
+                r.log("world/targets/truth", rr.Points3D(truth.ct_to_base(targets_ct), radii=2.0, colors=(0, 255, 0), labels=labels))
+        b, a = result.before, result.after
+        rows = [f"| {name} | {getattr(b, name):.3f} | {getattr(a, name):.3f} |" for name in type(b).model_fields]
+        text = "\n".join(
+            [
+                f"### registration ({result.method}), start yaw {result.start_yaw_deg:g} deg",
+                "| metric | before | after |",
+                "|---|---|---|",
+                *rows,
+                "",
+                f"quality {result.quality:.3f}, metric {result.metric_value:.4g}, {result.iterations} iterations, {result.wall_time_s:.2f} s",
+            ]
+        )
+        r.log("registration/metrics", rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN))
+
+    def slice_scores(self, index: int, abscissa_mm: Sequence[float], scores: Sequence[float]) -> None:
+        """A target's slice-matching score curve (per sweep x, or per offset in sweep mode)."""
+        if self.on and len(scores):
+            self.recorder.log(  # type: ignore[union-attr]
+                f"plots/slice_match/target_{index:02d}", rr.BarChart(np.asarray(scores, dtype=float), abscissa=np.asarray(abscissa_mm, dtype=float))
+            )
+
+    def estimates(self, estimates_mm: np.ndarray) -> None:
+        if self.on and len(estimates_mm):
+            labels = [f"target {i}" for i in range(len(estimates_mm))]
+            self.recorder.log("world/targets/estimate", rr.Points3D(np.asarray(estimates_mm, dtype=float), radii=2.0, colors=(0, 160, 255), labels=labels))  # type: ignore[union-attr]
+
+
+def liver_recording(ctx: Context) -> LiverRecording:
+    """The run's liver logger: made on the first call (blueprint, telemetry hook), shared after."""
+    recorder = ctx.recorder
+    rig = ctx.resources if isinstance(ctx.resources, Rig) else None
+    if recorder is None:
+        return LiverRecording(None, rig)
+    return recorder.attachment("liver", lambda: LiverRecording(recorder, rig))
