@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from transitions import Machine
 
 from liverfsm.backend import Resources, RunOptions
@@ -128,8 +128,8 @@ class Engine:
                 resources = self.mission.backend.open(
                     self.mission.backend_settings, self.options, self.scope, self.watchdogs
                 )
-            except (ValueError, FileNotFoundError) as exc:
-                return self._finish("aborted", None, f"backend: {exc}", EXIT_BAD_INPUT, wall0)
+            except (ValueError, FileNotFoundError) as exc:  # bad settings or options: one line, exit 2
+                return self._finish("aborted", None, f"backend: {_one_line(exc)}", EXIT_BAD_INPUT, wall0)
             self.recorder.set_clock(resources.clock.now)
             ctx = Context(resources.clock, self.scope, self.recorder, resources)
             try:
@@ -255,6 +255,8 @@ class Engine:
                     self._model.trigger("on_retry")
                     continue
                 self.recorder.event("retries_exhausted", state=name, attempts=attempt, last=outcome)
+                if retry.exhausted is None and outcome in spec.on:
+                    return outcome, None  # the outcome's own route, now that retrying is over
                 return "exhausted", None
             if outcome == TIMEOUT and TIMEOUT not in spec.on:
                 return "abort", result.reason
@@ -404,6 +406,13 @@ class Engine:
         self.recorder.event("run_finished", outcome=outcome, final_state=final_state, reason=reason, exit_code=code)
         self.recorder.write_summary()
         return RunResult(outcome=outcome, final_state=final_state, exit_code=code, run_dir=str(self.run_dir), reason=reason)
+
+
+def _one_line(exc: Exception) -> str:
+    """A pydantic error (``--seed -1`` reaching the backend's settings) as one line, not a report."""
+    if isinstance(exc, ValidationError):
+        return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors())
+    return " ".join(str(exc).split())
 
 
 class BadInput(Exception):

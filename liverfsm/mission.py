@@ -65,7 +65,9 @@ class RetrySpec(Strict):
     on: list[str] = Field(default_factory=list, description="outcomes (and 'timeout', 'guard_failed') that retry")
     backoff_s: float = Field(0.0, ge=0, le=3600, description="wait before the first retry (mission clock)")
     backoff_factor: float = Field(1.0, ge=1, le=10, description="each further wait is this much longer")
-    exhausted: str | None = Field(None, description="where to go when retries run out (default: the safe state)")
+    exhausted: str | None = Field(
+        None, description="where to go when retries run out (default: the outcome's own 'on' route, else the safe state)"
+    )
 
     def delay_s(self, retry_number: int) -> float:
         """Wait before retry ``retry_number`` (1-based)."""
@@ -146,7 +148,8 @@ class LoadedMission:
                 out.append((name, outcome, dest))
             if spec.retry and spec.retry.max > 0:
                 out.append((name, "retry", name))
-                out.append((name, "exhausted", spec.retry.exhausted or safe))
+                if spec.retry.exhausted is not None or not set(spec.retry.on) <= set(spec.on):
+                    out.append((name, "exhausted", spec.retry.exhausted or safe))
             if spec.terminal is None and name != safe:
                 out.append((name, "abort", safe))
         return out
@@ -356,7 +359,8 @@ def successors(model: Mission, name: str) -> set[str]:
     out = set(spec.on.values())
     if spec.retry is not None:
         out.add(name)
-        out.add(spec.retry.exhausted or model.safe_state)
+        if spec.retry.exhausted is not None or not set(spec.retry.on) <= set(spec.on):
+            out.add(spec.retry.exhausted or model.safe_state)
     if spec.terminal is None and name != model.safe_state:
         out.add(model.safe_state)
     return out

@@ -296,3 +296,20 @@ def test_approval_declined_aborts_before_entering(tmp_path: Path) -> None:
     result, summary, events = run_in_process(path, tmp_path / "run", operator=operator)
     assert operator.asked == ["A"]
     assert result.outcome == "aborted" and [s["name"] for s in summary["states"]] == ["Safe"]
+
+
+def test_exhausted_retries_follow_the_outcome_route_when_mapped(tmp_path: Path) -> None:
+    path = write_mission(tmp_path, dedent(f"""\
+        initial: F
+        safe_state: Safe
+        states:
+          F:
+            plugin: "{TOY}:Flaky"
+            params: {{fail_times: 10}}
+            retry: {{max: 1, on: [failed]}}
+            on: {{done: Done, failed: GiveUp}}
+          GiveUp: {{terminal: failure}}
+        """) + SAFE)
+    result, summary, events = run_in_process(path, tmp_path / "run")
+    assert (result.outcome, result.final_state) == ("failure", "GiveUp")
+    assert [e["dest"] for e in kinds(events, "transition")] == ["F", "GiveUp"]
