@@ -312,4 +312,5 @@ def test_exhausted_retries_follow_the_outcome_route_when_mapped(tmp_path: Path) 
         """) + SAFE)
     result, summary, events = run_in_process(path, tmp_path / "run")
     assert (result.outcome, result.final_state) == ("failure", "GiveUp")
-    assert [e["dest"] for e in kinds(events, "transition")] == ["F", "GiveUp"]
+    assert [e["dest"] for e in kinds(events, "transition")] == ["GiveUp"]
+    assert [e["attempt"] for e in kinds(events, "retry")] == [2]
