@@ -24,6 +24,7 @@ from liverfsm.graph import to_dot, to_mermaid
 from liverfsm.mission import LoadedMission, Mission, load_mission
 from liverfsm.operator import AutoApprove, TerminalOperator
 from liverfsm.plugin import RegistryError, command_entry_points, state_registry
+from liverfsm.review import add_parser as add_review_parser
 from liverfsm.yamlsource import SourceError
 
 
@@ -273,6 +274,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("schema", help="print the JSON Schema of mission files")
     p.set_defaults(func=cmd_schema)
+
+    add_review_parser(sub)
 
     for ep in command_entry_points():
         try:
