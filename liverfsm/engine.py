@@ -81,13 +81,22 @@ class Engine:
         viewer: str | None = None,
         cancel_grace_s: float = 2.0,
         resume_from: Path | None = None,
+        resume_at: str | None = None,
     ) -> None:
+        """``resume_at`` (with ``resume_from``) starts the resumed run at that state instead of the
+        checkpoint's ``next_state``: a run stopped early (say ``Acquire.on.done=Done``) can then be
+        continued at ``Register``, and several resumes can share one prefix (the evaluation does)."""
+        if resume_at is not None and resume_from is None:
+            raise ValueError("resume_at needs resume_from")
+        if resume_at is not None and resume_at not in mission.states:
+            raise ValueError(f"resume_at: no state {resume_at!r} in mission {mission.name!r}")
         self.mission = mission
         self.run_dir = Path(run_dir)
         self.options = options or RunOptions(run_dir=self.run_dir)
         self.operator = operator or AutoApprove()
         self.cancel_grace_s = cancel_grace_s
         self.resume_from = resume_from
+        self.resume_at = resume_at
         self.scope = CancelScope()
         self.summary = Summary(
             mission=mission.name,
@@ -171,7 +180,7 @@ class Engine:
             for key, value in load_values(folder).items():
                 ctx.set(key, value)
             resources.restore(point.snapshot)
-            start = point.next_state
+            start = point.next_state if self.resume_at is None else self.resume_at
             self.machine.set_state(start)
             self.recorder.event("resumed", from_run=str(self.resume_from), after=point.completed, outcome=point.outcome, at=start)
         return start

@@ -314,3 +314,44 @@ def test_exhausted_retries_follow_the_outcome_route_when_mapped(tmp_path: Path) 
     assert (result.outcome, result.final_state) == ("failure", "GiveUp")
     assert [e["dest"] for e in kinds(events, "transition")] == ["GiveUp"]
     assert [e["attempt"] for e in kinds(events, "retry")] == [2]
+
+
+def test_resume_at_a_named_state_shares_one_prefix(tmp_path: Path) -> None:
+    """A run stopped early by route overrides continues at a chosen state, twice from one prefix."""
+    from liverfsm.backend import RunOptions
+    from liverfsm.engine import Engine
+    from liverfsm.mission import load_mission
+
+    body = dedent(f"""\
+        initial: A
+        safe_state: Safe
+        states:
+          A:
+            plugin: "{TOY}:Count"
+            params: {{by: 3}}
+            on: {{done: B}}
+          B:
+            plugin: "{TOY}:Count"
+            params: {{by: 10}}
+            on: {{done: R}}
+          R:
+            plugin: "{TOY}:ReadCount"
+            on: {{done: Done}}
+        """) + SAFE
+    path = write_mission(tmp_path, body)
+    # stop after A, keeping B reachable (unreachable states are errors): a zero wait whose
+    # never-taken `failed` branch leads on
+    stop = ["states.A.on.done=Hold", "states.Hold={plugin: wait, params: {seconds: 0}, on: {done: Done, failed: B}}"]
+    prefix = Engine(load_mission(path, stop), tmp_path / "prefix", options=RunOptions(), record=False).run()
+    assert (prefix.outcome, prefix.final_state) == ("success", "Done")
+    assert [s["name"] for s in read_summary(tmp_path / "prefix")["states"]] == ["A", "Hold"]
+    for name, by in (("one", 10), ("two", 20)):
+        mission = load_mission(path, [f"states.B.params.by={by}"])
+        result = Engine(mission, tmp_path / name, options=RunOptions(), record=False, resume_from=tmp_path / "prefix", resume_at="B").run()
+        assert (result.outcome, result.final_state) == ("success", "Done")
+        assert [s["name"] for s in read_summary(tmp_path / name)["states"]] == ["B", "R"]
+        assert load_values(tmp_path / name / "checkpoint")["count"] == 3 + by
+    with pytest.raises(ValueError, match="no state 'Nope'"):
+        Engine(load_mission(path, []), tmp_path / "bad", resume_from=tmp_path / "prefix", resume_at="Nope")
+    with pytest.raises(ValueError, match="needs resume_from"):
+        Engine(load_mission(path, []), tmp_path / "bad2", resume_at="B")
