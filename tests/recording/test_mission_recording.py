@@ -1,0 +1,137 @@
+"""A liver mission's run.rrd read back: entity layout, frames per acquisition step, forces
+against the run's events, every transition in the state log, and a valid file also when a
+watchdog trips or SIGINT stops the run. One run per scenario, shared by the module."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.recording.helpers import Rrd, context_value, events, run_mission, verify
+
+pytestmark = pytest.mark.slow
+
+ALWAYS = {
+    "mission/graph", "mission/state", "mission/log",
+    "world/robot/tcp", "world/robot/trajectory", "plots/force/contact", "plots/force/limit",
+    "world/camera", "world/camera/rgb", "world/camera/depth", "world/camera/body_mask", "world/camera/contact_px",
+    "world/contact/body_point", "world/contact/p0",
+    "world/probe", "world/probe/us", "world/probe/us/image", "world/probe/us/mask",
+    "plots/hv_search/area", "plots/hv_search/epsilon_0",
+}
+AFTER_ACQUIRE = {"world/h_us"}
+AFTER_REGISTER = {
+    "world/registration/before", "world/registration/before/hv", "world/ct", "world/ct/hv", "world/ct/targets",
+    "world/targets/g_hat", "world/targets/truth", "registration/metrics",
+}
+
+
+def _done(run_dir: Path, state: str) -> bool:
+    return any(e["kind"] == "state_left" and e["state"] == state and not e["outcome"].startswith("abort") for e in events(run_dir))
+
+
+@pytest.fixture(scope="module")
+def full(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Rrd]:
+    out = tmp_path_factory.mktemp("rec") / "run"
+    result = run_mission(out)
+    assert result.returncode in (0, 1), result.stdout[-2000:]
+    return out, Rrd(out / "run.rrd")
+
+
+@pytest.fixture(scope="module")
+def tripped(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Rrd]:
+    out = tmp_path_factory.mktemp("rec") / "trip"
+    result = run_mission(out, "--fault", "force_spike@Acquire")
+    assert result.returncode == 1, result.stdout[-2000:]
+    return out, Rrd(out / "run.rrd")
+
+
+def test_entity_layout(full: tuple[Path, Rrd]) -> None:
+    run_dir, rrd = full
+    assert _done(run_dir, "Register"), "the mission must get past registration for this test"
+    expected = ALWAYS | AFTER_ACQUIRE | AFTER_REGISTER
+    if _done(run_dir, "SliceMatch"):
+        expected |= {"world/targets/estimate", "plots/slice_match/target_00"}
+    assert expected <= rrd.entities(), sorted(expected - rrd.entities())
+
+
+def test_one_us_frame_and_mask_per_acquisition_step(full: tuple[Path, Rrd]) -> None:
+    run_dir, rrd = full
+    acquire_step = next(e["seq"] for e in events(run_dir) if e["kind"] == "state_entered" and e["state"] == "Acquire")
+    slices = context_value(run_dir, "acquired_slices")
+    assert slices >= 32
+    images = [t for t, _ in rrd.rows("world/probe/us/image", "EncodedImage:blob") if t["step"] == acquire_step]
+    masks = [t for t, _ in rrd.rows("world/probe/us/mask", "SegmentationImage:buffer") if t["step"] == acquire_step]
+    poses = [t for t, _ in rrd.rows("world/probe", "Transform3D:translation") if t["step"] == acquire_step]
+    assert len(images) == len(masks) == len(poses) == slices
+    frames = [t["frame"] for t in images]
+    assert frames == sorted(set(frames)), "one frame index per image"
+    # the sweep's poses span the acquisition's x range
+    x_range = context_value(run_dir, "acquisition")["x_range_mm"]
+    xs = [v[0][0] for t, v in rrd.rows("world/probe", "Transform3D:translation") if t["step"] == acquire_step]
+    assert min(xs) == pytest.approx(x_range[0], abs=1.5) and max(xs) == pytest.approx(x_range[1], abs=1.5)
+
+
+def test_force_at_contact_matches_the_contact_result(full: tuple[Path, Rrd]) -> None:
+    run_dir, rrd = full
+    contact = context_value(run_dir, "contact")
+    t_left = next(e["t_s"] for e in events(run_dir) if e["kind"] == "state_left" and e["state"] == "Contact")
+    t, force = rrd.scalars("plots/force/contact")
+    window = (t >= t_left - 0.2) & (t <= t_left + 1e-6)  # Contact averages the force over its last 0.2 s
+    assert window.sum() >= 5  # 50 Hz
+    assert np.mean(force[window]) == pytest.approx(contact["force_n"], abs=2.0)
+    limit_t, limit = rrd.scalars("plots/force/limit")
+    assert set(limit.tolist()) == {35.0}  # missions/liver_followup.yaml's force_limit
+    assert 45 <= len(t) / (t.max() - t.min()) <= 55  # decimated to 50 Hz, not 500
+
+
+def test_state_log_has_every_transition(full: tuple[Path, Rrd]) -> None:
+    run_dir, rrd = full
+    logged = rrd.texts()
+    transitions = [e for e in events(run_dir) if e["kind"] == "transition"]
+    assert len(transitions) >= 5
+    for e in transitions:
+        line = f"{e['source']} --{e['trigger']}--> {e['dest']}"
+        levels = [lv for lv, text in logged if text == line]
+        assert levels, f"{line} not in the state log"
+        assert levels[0] == ("WARN" if e["trigger"] in ("abort", "exhausted") else "INFO")
+    states = rrd.rows("mission/state", "TextDocument:text")
+    entered = [e for e in events(run_dir) if e["kind"] == "state_entered"]
+    assert len(states) == len(entered) + len(transitions)
+
+
+def test_full_run_verifies(full: tuple[Path, Rrd]) -> None:
+    run_dir, _ = full
+    result = verify(run_dir / "run.rrd")
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert (run_dir / "run.rrd").stat().st_size < 100e6
+
+
+def test_watchdog_trip_is_recorded_with_its_force(tripped: tuple[Path, Rrd]) -> None:
+    run_dir, rrd = tripped
+    trips = [e for e in events(run_dir) if e["kind"] == "watchdog_trip" and e["monitor"] == "force_limit"]
+    assert trips
+    trip = trips[0]
+    t, force = rrd.scalars("plots/force/contact")
+    at = np.abs(t - trip["t_s"]) < 1e-6
+    assert at.sum() == 1, "the tripping tick is in the recording"
+    assert force[at][0] == pytest.approx(trip["value"], rel=1e-9)
+    assert force[t < trip["t_s"] - 1e-6].max() <= trip["limit"]  # nothing over the limit before it
+    assert any(lv == "ERROR" and "watchdog force_limit" in text for lv, text in rrd.texts())
+    assert any(text == "Acquire --abort--> SafeRetract" for _, text in rrd.texts())
+    result = verify(run_dir / "run.rrd")
+    assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_sigint_during_acquire_leaves_a_valid_recording(tmp_path: Path) -> None:
+    out = tmp_path / "sigint"
+    result = run_mission(out, sigint_at_state="Acquire")
+    assert result.returncode == 130, result.stdout[-2000:]
+    assert any(e["kind"] == "signal" for e in events(out))
+    check = verify(out / "run.rrd")
+    assert check.returncode == 0, check.stdout + check.stderr
+    rrd = Rrd(out / "run.rrd")
+    assert {"world/probe/us/image", "plots/force/contact", "mission/log"} <= rrd.entities()
+    assert any("signal" in text for _, text in rrd.texts())
