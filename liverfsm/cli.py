@@ -78,6 +78,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         return _print_problems(exc)
     if base_dir is not None:
         mission.base_dir = base_dir
+    fault_problems = _fault_state_problems(options.faults, mission)
+    if fault_problems:
+        for line in fault_problems:
+            print(line, file=sys.stderr)
+        return EXIT_BAD_INPUT
     needs_operator = [n for n, rs in mission.states.items() if rs.spec.approve]
     if args.autonomy == "supervised" and needs_operator and not sys.stdin.isatty():
         print(
@@ -124,6 +129,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     reason = f" ({result.reason})" if result.reason else ""
     print(f"{result.outcome}: final state {result.final_state}{reason}; see {run_dir}/summary.json")
     return result.exit_code
+
+
+def _fault_state_problems(faults: list[str], mission: LoadedMission) -> list[str]:
+    """``--fault KIND@STATE`` naming a state the mission lacks would silently never fire."""
+    out = []
+    for n, text in enumerate(faults, start=1):
+        _, at, rest = text.partition("@")
+        state = rest.split("+", 1)[0].split("=", 1)[0].strip()
+        if at and state != "*" and state not in mission.states:
+            out.append(f"--fault #{n}: {text}: state {state!r} is not in the mission (states: {', '.join(mission.states)})")
+    return out
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
