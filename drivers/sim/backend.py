@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from liverfsm.backend import Backend, Resources, RunOptions
 from liverfsm.cancel import CancelScope
@@ -71,13 +71,19 @@ class SimSettings(BaseModel):
             return [parse_fault(v) if isinstance(v, str) else v for v in value]
         return value
 
-    @model_validator(mode="after")
-    def _arm_overrides_valid(self) -> SimSettings:
-        unknown = sorted(set(self.arm) - set(ArmParams.model_fields))
+    @field_validator("arm")
+    @classmethod
+    def _arm_overrides_valid(cls, arm: dict[str, float]) -> dict[str, float]:
+        unknown = sorted(set(arm) - set(ArmParams.model_fields))
         if unknown:
             raise ValueError(f"unknown arm setting(s) {', '.join(unknown)}")
-        ArmParams.model_validate({**ArmParams().model_dump(), **self.arm})
-        return self
+        try:
+            ArmParams.model_validate({**ArmParams().model_dump(), **arm})
+        except ValidationError as exc:  # located at drivers.arm, not at a made-up drivers.<field>
+            first = exc.errors()[0]
+            msg = str(first["msg"]).replace("Input should be", "must be")
+            raise ValueError(f"{'.'.join(str(p) for p in first['loc'])}: {msg}") from None
+        return arm
 
     def resolved_profile(self) -> SimProfile:
         """The named profile with this mission's overrides applied."""
