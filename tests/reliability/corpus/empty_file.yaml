@@ -1,0 +1,2 @@
+# an empty file
+# expect: : mission: required key is missing

@@ -1,0 +1,25 @@
+# an input given a file and the backend
+# expect: :6: inputs.hv_label: give exactly one of
+mission: {name: corpus, version: 1}
+drivers: {backend: sim, seed: 0}
+inputs:
+  hv_label: {file: x.nii.gz, backend: true}
+watchdogs:
+  - monitor: force_limit
+    params: {max_force_n: 35}
+initial: Contact
+safe_state: SafeRetract
+states:
+  Contact:
+    plugin: contact
+    timeout_s: 60
+    params: {hover_mm: 60}
+    on: {done: Lift, no_body: SafeRetract, no_contact: SafeRetract}
+  Lift:
+    plugin: safe_retract
+    on: {done: Done}
+  SafeRetract:
+    plugin: safe_retract
+    on: {done: Aborted}
+  Done: {terminal: success}
+  Aborted: {terminal: failure}

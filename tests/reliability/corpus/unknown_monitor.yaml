@@ -1,0 +1,23 @@
+# a watchdog nobody registered
+# expect: :6: watchdogs[0].monitor: unknown watchdog 'force_limiter'
+mission: {name: corpus, version: 1}
+drivers: {backend: sim, seed: 0}
+watchdogs:
+  - monitor: force_limiter
+    params: {max_force_n: 35}
+initial: Contact
+safe_state: SafeRetract
+states:
+  Contact:
+    plugin: contact
+    timeout_s: 60
+    params: {hover_mm: 60}
+    on: {done: Lift, no_body: SafeRetract, no_contact: SafeRetract}
+  Lift:
+    plugin: safe_retract
+    on: {done: Done}
+  SafeRetract:
+    plugin: safe_retract
+    on: {done: Aborted}
+  Done: {terminal: success}
+  Aborted: {terminal: failure}
