@@ -10,15 +10,15 @@ the pipeline never gets perfect geometry. Everything is deterministic from the s
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from liverfsm.backend import Backend, Resources, RunOptions
 from liverfsm.cancel import CancelScope
-from liverfsm.clock import VirtualClock
-from liverfsm.drivers.base import Calibration, ProbeTick, Rig, RgbdFrame, UsFrame
+from liverfsm.clock import Clock, VirtualClock
+from liverfsm.drivers.base import Calibration, ProbeTick, Rig, RgbdFrame, Robot, UsFrame
 from liverfsm.drivers.safety import install_safety_monitors
 from liverfsm.drivers.sim.camera_render import CameraRenderer
 from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault
@@ -98,16 +98,37 @@ class SimSettings(BaseModel):
         return p.model_copy(update=updates)
 
 
+class ProbeTruth(Protocol):
+    """Where the probe really is and how hard it presses: what the twin's sensors render from.
+
+    The sim's :class:`SimArm` is one; a view of a real arm's driver is another
+    (:class:`liverfsm.drivers.twin_sensors.TwinArmView`), so the same camera and probe
+    render the twin at a hardware robot's pose.
+    """
+
+    def pose(self) -> np.ndarray:
+        """T_base_from_tcp as the robot reports it (the calibrated probe tip)."""
+
+    def true_probe_pose(self) -> np.ndarray:
+        """T_base_from_probe of the real tip (tool error applied)."""
+
+    def contact_force_n(self) -> float:
+        """Normal force on the probe (N): what couples and compresses the tissue."""
+
+
 class SimCamera:
-    """The end-effector RGB-D camera: renders from its TRUE pose, reports the CALIBRATED one."""
+    """The end-effector RGB-D camera: renders from its TRUE pose, reports the CALIBRATED one.
+
+    Capture time passes on the mission clock (virtual on the sim, wall time on hardware).
+    """
 
     def __init__(
         self,
         renderer: CameraRenderer,
-        arm: SimArm,
+        arm: ProbeTruth,
         world: SimWorld,
         calibration: Calibration,
-        clock: VirtualClock,
+        clock: Clock,
         scope: CancelScope,
         faults: FaultSchedule,
         frame_time_s: float,
@@ -129,7 +150,7 @@ class SimCamera:
     def capture(self) -> RgbdFrame:
         """One aligned colour + depth frame; ``T_base_from_camera`` from the calibrated offsets."""
         self.scope.check()
-        self.clock.advance(self.frame_time_s)
+        self.clock.sleep(self.frame_time_s)
         now = self.clock.now()
         no_body = self.faults.active("no_body", now) is not None
         frame = self.renderer.render(self.true_pose(), self.world.T_base_from_phantom, t_s=now, show_body=not no_body)
@@ -147,23 +168,28 @@ class SimProbe:
     watchdogs a :class:`ProbeTick`. ``frame_freeze`` stops new captures (the read waits,
     ticking the watchdogs, and gives up after ``max_wait_s``); ``frame_dropout`` blacks the
     image out.
+
+    ``robot`` gives the reported pose and force stamped on each frame; ``arm`` (default the
+    SimRobot's arm) the true pose and force the image is rendered from. Waiting for a frame
+    is ``clock.sleep``: virtual time on the sim, wall time when the robot is real.
     """
 
     def __init__(
         self,
         us: UltrasoundSim,
-        robot: SimRobot,
+        robot: Robot,
         world: SimWorld,
-        clock: VirtualClock,
+        clock: Clock,
         scope: CancelScope,
         watchdogs: Watchdogs | None,
         faults: FaultSchedule,
         frame_rate_hz: float,
         max_wait_s: float,
+        arm: ProbeTruth | None = None,
     ) -> None:
         self.us = us
         self.robot = robot
-        self.arm = robot.arm
+        self.arm: ProbeTruth = arm if arm is not None else robot.arm  # type: ignore[attr-defined]
         self.world = world
         self.clock = clock
         self.scope = scope
@@ -193,12 +219,12 @@ class SimProbe:
             self._tick(now, stale_t, None)
             if waited >= self.max_wait_s:
                 raise TimeoutError(f"probe: no new frame for {waited:.1f} s (feed frozen)")
-            self.clock.advance(self.period_s)
+            self.clock.sleep(self.period_s)
             waited += self.period_s
         t_cap = np.floor(self.clock.now() / self.period_s + 1e-9) * self.period_s
         if newer_than_s is not None and t_cap <= newer_than_s:
             t_next = (np.floor(newer_than_s / self.period_s + 1e-9) + 1) * self.period_s
-            self.clock.advance(max(0.0, t_next - self.clock.now()))
+            self.clock.sleep(max(0.0, t_next - self.clock.now()))
             t_cap = t_next
         t_cap = float(t_cap)
         last = self._last
