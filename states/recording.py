@@ -167,7 +167,7 @@ class Telemetry(Monitor):
             if norm > self._peak:
                 self._peak = norm
             t = sample.t_s
-            if t < self._next_t and not over:
+            if t < self._next_t - 1e-6 and not over:  # tolerance: tick times carry float drift
                 return None
             self._t.append(t)
             self._tcp.append(sample.tcp_mm.tolist())

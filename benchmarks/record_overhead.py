@@ -1,0 +1,61 @@
+"""What recording costs: the liver mission with and without run.rrd, same seed, in one process.
+
+Run: .venv/bin/python benchmarks/record_overhead.py [--repeats 3] [--mission missions/liver_followup.yaml]
+Prints each run's wall time, the medians, their ratio (target <= 1.20) and the .rrd size
+(target < 100 MB). Runs alternate (off, on, off, on, ...) so drift on a shared machine hits
+both alike; the backend's phantom build is part of both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+from liverfsm.backend import RunOptions
+from liverfsm.engine import Engine
+from liverfsm.mission import load_mission
+from liverfsm.operator import AutoApprove
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run_once(mission_path: Path, out: Path, record: bool, seed: int) -> tuple[float, str, int]:
+    """Wall seconds, outcome and .rrd bytes of one run."""
+    mission = load_mission(mission_path, [])
+    options = RunOptions(seed=seed, run_dir=out)
+    t0 = time.perf_counter()
+    result = Engine(mission, out, options=options, operator=AutoApprove(), record=record).run()
+    wall = time.perf_counter() - t0
+    rrd = out / "run.rrd"
+    return wall, f"{result.outcome}@{result.final_state}", rrd.stat().st_size if rrd.exists() else 0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--mission", type=Path, default=ROOT / "missions" / "liver_followup.yaml")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+    warnings.simplefilter("ignore")
+    walls: dict[bool, list[float]] = {False: [], True: []}
+    sizes: list[int] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.repeats):
+            for record in (False, True):
+                out = Path(tmp) / f"{i}-{'rec' if record else 'norec'}"
+                wall, outcome, size = run_once(args.mission, out, record, args.seed)
+                walls[record].append(wall)
+                if record:
+                    sizes.append(size)
+                print(f"run {i} {'record   ' if record else 'no-record'}: {wall:6.2f} s  {outcome}" + (f"  run.rrd {size / 1e6:.1f} MB" if record else ""), flush=True)
+    off, on = statistics.median(walls[False]), statistics.median(walls[True])
+    print(f"median wall: no-record {off:.2f} s, record {on:.2f} s; ratio {on / off:.3f} (target <= 1.20)")
+    print(f"run.rrd: median {statistics.median(sizes) / 1e6:.1f} MB, largest {max(sizes) / 1e6:.1f} MB (target < 100 MB)")
+
+
+if __name__ == "__main__":
+    main()

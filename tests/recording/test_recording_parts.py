@@ -1,0 +1,140 @@
+"""The recording's parts on small data: the US image plane's geometry, the telemetry's
+decimation (peaks and the tripping tick kept), H_US points, the review summary, the viewer
+sinks (file + live viewer over gRPC)."""
+
+from __future__ import annotations
+
+import io
+import socket
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import SimpleITK as sitk
+
+from liverfsm.drivers.base import RobotTick
+from liverfsm.geometry import T_probe_from_image
+from liverfsm.record import RunRecorder, StateRecord, Summary
+from liverfsm.review import has_display, review
+from liverfsm.states.recording import Telemetry, T_probe_from_plane, mask_points_mm, us_pinhole
+from tests.recording.helpers import RERUN, Rrd, verify
+
+
+def test_us_pixels_land_where_the_probe_geometry_puts_them() -> None:
+    shape, spacing = (180, 240), (0.3, 0.4)
+    T = T_probe_from_plane(shape, spacing, offset_mm=5.0)
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0)  # a rotation: the image is not mirrored
+    pin = us_pinhole(shape, spacing, offset_mm=5.0)
+    K = np.asarray(pin.image_from_camera.as_arrow_array().to_pylist()[0]).reshape(3, 3).T  # column-major
+    rng = np.random.default_rng(0)
+    for col, row in rng.uniform([0, 0], [shape[1] - 1, shape[0] - 1], size=(20, 2)):
+        # the pinhole's ray through pixel centre (col + 0.5, row + 0.5), at its image plane depth
+        ray = np.linalg.inv(K) @ np.array([col + 0.5, row + 0.5, 1.0])
+        p_cam = ray * 5.0 / ray[2]
+        p_probe = T @ np.append(p_cam, 1.0)
+        expected = T_probe_from_image(shape, spacing) @ np.array([col, row, 0.0, 1.0])
+        np.testing.assert_allclose(p_probe[:3], expected[:3], atol=1e-9)
+
+
+def _ticks(n: int, spike_at: int, spike_n: float, dt: float = 0.002) -> list[RobotTick]:
+    out = []
+    for k in range(n):
+        f = spike_n if k == spike_at else 10.0 + 0.001 * k
+        out.append(RobotTick(k * dt, np.array([400.0 + 0.01 * k, 0.0, 100.0]), np.array([0.0, 0.0, f]), 10.0, True))
+    return out
+
+
+def test_telemetry_decimates_to_50_hz_and_keeps_spikes(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path, Summary(mission="t"))
+    tel = Telemetry(rec, limit_n=None)
+    for tick in _ticks(1000, spike_at=123, spike_n=30.0):  # 2 s at 500 Hz; the spike inside a window
+        assert tel.check(tick) is None
+    tel.flush()
+    rec.close()
+    rrd = Rrd(tmp_path / "run.rrd")
+    t, force = rrd.scalars("plots/force/contact")
+    assert len(t) == 100
+    np.testing.assert_allclose(np.diff(t), 0.02, atol=1e-6)
+    assert force.max() == pytest.approx(30.0)  # the window's peak, not its last tick
+    tcp = rrd.rows("world/robot/tcp", "Transform3D:translation")
+    assert len(tcp) == 100 and tcp[-1][1][0][0] == pytest.approx(400.0 + 0.01 * 990)
+    path = rrd.rows("world/robot/trajectory", "LineStrips3D:strips")[-1][1][0]
+    assert np.all(np.linalg.norm(np.diff(np.asarray(path), axis=0), axis=1) >= 1.0 - 1e-9)
+    assert verify(tmp_path / "run.rrd").returncode == 0
+
+
+def test_telemetry_sends_the_tick_over_the_limit_at_once(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path, Summary(mission="t"))
+    tel = Telemetry(rec, limit_n=25.0)
+    for tick in _ticks(130, spike_at=127, spike_n=31.5):  # the run would stop at the spike
+        tel.check(tick)
+    rec.close()  # no flush: the over-limit tick was sent when it came
+    t, force = Rrd(tmp_path / "run.rrd").scalars("plots/force/contact")
+    assert t[-1] == pytest.approx(127 * 0.002) and force[-1] == pytest.approx(31.5)
+    lim_t, lim = Rrd(tmp_path / "run.rrd").scalars("plots/force/limit")
+    assert set(lim.tolist()) == {25.0}
+
+
+def test_h_us_points_are_the_voxels_physical_positions() -> None:
+    arr = np.zeros((4, 5, 6), np.uint8)
+    arr[1, 2, 3] = arr[3, 4, 5] = 1
+    img = sitk.GetImageFromArray(arr)
+    img.SetSpacing((0.5, 0.7, 1.1))
+    img.SetOrigin((10.0, -4.0, 2.0))
+    img.SetDirection((0, -1, 0, 1, 0, 0, 0, 0, 1))
+    pts = mask_points_mm(img)
+    expected = [img.TransformIndexToPhysicalPoint((3, 2, 1)), img.TransformIndexToPhysicalPoint((5, 4, 3))]
+    np.testing.assert_allclose(pts, expected)
+    assert len(mask_points_mm(sitk.GetImageFromArray(np.ones((10, 10, 10), np.uint8)), limit=100)) == 100
+
+
+def test_review_prints_states_trips_and_targets(tmp_path: Path) -> None:
+    s = Summary(mission="liver_followup", outcome="aborted", final_state="Aborted", exit_code=1, reason="watchdog")
+    s.states = [StateRecord(name="Contact", outcome="done", attempts=1, duration_s=27.3, wall_s=0.4), StateRecord(name="Acquire", outcome="abort (watchdog)", attempts=2, duration_s=3.5)]
+    s.trips = [{"monitor": "force_limit", "value": 41.2, "limit": 35.0, "t_s": 30.1, "detail": "contact force 41.2 N > 35 N"}]
+    s.targets = [{"index": 0, "error_mm": 1.25, "found": True, "truth_mm": [1.0, 2.0, 3.0], "sweep": list(range(20))}]
+    rec = RunRecorder(tmp_path, s, record=False)
+    rec.close()
+    out = io.StringIO()
+    assert review(tmp_path, open_viewer=False, out=out) == 0
+    text = out.getvalue()
+    assert "outcome aborted" in text and "Contact" in text and "27.30 s" in text and "x2" in text
+    assert "force_limit: 41.2 > 35" in text
+    assert "error_mm" in text and "1.25" in text and "sweep" not in text  # long lists left out of the table
+    assert "no recording" in text
+
+
+def test_display_detection() -> None:
+    assert not has_display({}, "linux")
+    assert has_display({"DISPLAY": ":0"}, "linux") and has_display({"WAYLAND_DISPLAY": "wayland-0"}, "linux")
+    assert has_display({}, "darwin")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_live_viewer_gets_a_sink_beside_the_file(tmp_path: Path) -> None:
+    """--viewer ADDR: the recording streams to a gRPC server and run.rrd is still complete."""
+    port = _free_port()
+    server = subprocess.Popen([str(RERUN), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            with socket.socket() as s:
+                if s.connect_ex(("127.0.0.1", port)) == 0:
+                    break
+            time.sleep(0.1)
+        rec = RunRecorder(tmp_path, Summary(mission="t"), viewer=f"rerun+http://127.0.0.1:{port}/proxy")
+        rec.log_text("hello viewer")
+        rec.close()
+    finally:
+        server.terminate()
+        server.wait(timeout=10)
+    texts = [text for _, text in Rrd(tmp_path / "run.rrd").texts()]
+    assert texts == ["hello viewer"]
+    assert "error" not in (tmp_path / "events.jsonl").read_text()
