@@ -104,8 +104,11 @@ def parse_document(text: str, name: str) -> Document:
         line = mark.line + 1 if mark is not None else 1
         msg = " ".join(str(x) for x in (exc.context, exc.problem) if x)
         raise SourceError([Problem(f"{name}:{line}", "", f"YAML syntax error: {msg}")]) from None
+    except yaml.reader.ReaderError as exc:  # a control character: locate it, keep it to one line
+        line = text[: exc.position].count("\n") + 1
+        raise SourceError([Problem(f"{name}:{line}", "", f"YAML error: character {_char(exc.character)!r} is not allowed")]) from None
     except yaml.YAMLError as exc:
-        raise SourceError([Problem(f"{name}:1", "", f"YAML error: {exc}")]) from None
+        raise SourceError([Problem(f"{name}:1", "", f"YAML error: {' '.join(str(exc).split())}")]) from None
     lines: dict[Path_, int] = {}
     problems: list[Problem] = []
     if node is not None:
@@ -113,6 +116,10 @@ def parse_document(text: str, name: str) -> Document:
     if problems:
         raise SourceError(problems)
     return Document(name, data if data is not None else {}, lines)
+
+
+def _char(c: int | str) -> str:
+    return chr(c) if isinstance(c, int) else str(c)
 
 
 def _walk(
