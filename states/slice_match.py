@@ -25,6 +25,7 @@ from liverfsm.context import Context
 from liverfsm.geometry import apply, invert, probe_down_pose
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import MotionParams, move_on_body, probe_position, rig_of, settled_frame
+from liverfsm.states.recording import liver_recording
 from liverfsm.vision.omia import OmiaMatcher, resample_mask
 from liverfsm.vision.segment import make_segmenter
 from liverfsm.vision.slice import ct_axial_slice_mask, ct_plane_mask
@@ -65,6 +66,7 @@ class SliceMatch(State):
     def run(self, ctx: Context) -> str:
         p: SliceMatchParams = self.params  # type: ignore[assignment]
         rig = rig_of(ctx)
+        rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "full")
         T = np.asarray(ctx.get("T_base_from_ct"), dtype=float)
         label = ctx.get("hv_label")
@@ -86,6 +88,7 @@ class SliceMatch(State):
                     move_on_body(rig, x, p_branch[1], p.motion)
                     frames.append(settled_frame(rig, p.motion))
                     masks.append(segmenter.segment(frames[-1].image))
+                    rec.us_frame(frames[-1], masks[-1])
                 sweeps[key] = (frames, masks)
             frames, masks = sweeps[key]
             if p.mode == "sweep" and len(xs) > 1:
@@ -97,6 +100,7 @@ class SliceMatch(State):
                 scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
                 r_x, offsets = xs[int(np.argmax(scores))], []
             r = np.array([r_x, g_hat[1], g_hat[2]])
+            rec.slice_scores(i, offsets if offsets else xs, scores)
             estimates.append(
                 TargetEstimate(
                     index=i, ct_mm=g.tolist(), g_hat_mm=g_hat.tolist(), r_mm=r.tolist(),
@@ -105,6 +109,7 @@ class SliceMatch(State):
             )
             ctx.log(f"target {i}: g_hat_x {g_hat[0]:.1f} -> r_x {r[0]:.1f} mm (best score {max(scores):.3g})")
         ctx.set("target_estimates", estimates)
+        rec.estimates(np.array([e.r_mm for e in estimates]))
         return "done"
 
     @staticmethod
