@@ -7,13 +7,17 @@ at least ``lift_mm`` above where it was and at least ``safe_z_mm`` above the bas
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 import numpy as np
 from pydantic import Field
 
 from liverfsm.context import Context
 from liverfsm.drivers.safety import MAX_SPEED_IN_CONTACT_MM_S, WORKSPACE_MAX_MM
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import rig_of
+from liverfsm.drivers.base import Rig
+from liverfsm.states.motion import rig_of, true_probe_pose
 
 
 class SafeRetractParams(StateParams):
@@ -45,4 +49,24 @@ class SafeRetract(State):
         position = robot.tcp_pose()[:3, 3]
         ctx.set("retracted_to_mm", position)
         ctx.log(f"retracted to {np.round(position, 1).tolist()}")
+        if ctx.recorder is not None:  # summary.json: where the arm ended, so a run's safety can be checked after it
+            ctx.recorder.set_section("retract", retract_section(rig, status.protective_stop))
         return "done"
+
+
+def retract_section(rig: Rig, cleared_protective_stop: bool) -> dict[str, Any]:
+    """The final pose (and, on the twin, the true tip's clearance above the body or table)."""
+    section: dict[str, Any] = {
+        "tcp_mm": [round(float(v), 3) for v in rig.robot.tcp_pose()[:3, 3]],
+        "cleared_protective_stop": bool(cleared_protective_stop),
+        "safety_normal": bool(rig.robot.safety_status().normal),
+    }
+    T_true = true_probe_pose(rig)
+    surface = getattr(rig.truth, "surface_z_mm", None)
+    if T_true is not None and surface is not None:
+        x, y, z = (float(v) for v in T_true[:3, 3])
+        top = float(surface(x, y))
+        floor = float(getattr(rig.truth, "table_z_mm", 0.0))
+        section["true_tip_mm"] = [round(x, 3), round(y, 3), round(z, 3)]
+        section["clearance_mm"] = round(z - (top if math.isfinite(top) else floor), 3)
+    return section
