@@ -183,6 +183,8 @@ class UR5eRobot:
         self._period = 1.0 / settings.rtde_frequency_hz
         self._ticks = 0
         self._reconnects_left = settings.reconnect.attempts
+        self.program_restarts: list[str] = []  # why the control script was started again before a motion
+        self.max_monitor_gap_s = 0.0  # longest the monitor thread went between two of its cycles
 
     # -- connection -----------------------------------------------------------------------
     def connect(self) -> None:
@@ -230,6 +232,7 @@ class UR5eRobot:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+            log.info("UR5e monitor: longest gap between cycles %.0f ms", 1000 * self.max_monitor_gap_s)
         link, self._link = self._link, None
         if link is None:
             return
@@ -288,8 +291,11 @@ class UR5eRobot:
             if self.settings.controller_watchdog_hz
             else 0
         )
+        last_cycle = time.monotonic()
         while not self._stop_thread.is_set():
             now = time.monotonic()
+            self.max_monitor_gap_s = max(self.max_monitor_gap_s, now - last_cycle)
+            last_cycle = now
             if next_t > now:
                 time.sleep(next_t - now)
             next_t += self._period
@@ -374,6 +380,7 @@ class UR5eRobot:
         link = self._ensure_connected()
         self.scope.check()
         self._raise_if_unsafe()
+        self._ensure_program(link)
         self._halted = False
         self._tick_watchdogs = True
         return link
@@ -391,6 +398,40 @@ class UR5eRobot:
             self._raise_if_unsafe()
             self._check_link()
             raise RobotConnectionError(f"the controller refused {fn_name} (control script not running?)")
+
+    def _ensure_program(self, link: _Link) -> None:
+        """Start the control script again if the controller stopped it while the arm stood still.
+
+        The controller's RTDE watchdog stops the program when the client misses its kicks:
+        this process's monitor thread can starve for a moment while a state computes (a
+        registration on two busy cores). The arm was already still, so the next motion
+        uploads the script again (and restores the TCP) instead of failing; a stop during a
+        motion still fails that motion, and a protective stop is never cleared here.
+        """
+        if link.control.isProgramRunning():
+            return
+        reason = "the control script was not running before a motion (the controller's RTDE watchdog?)"
+        log.warning("UR controller at %s: %s; starting it again", self.settings.host, reason)
+        with self._cmd_lock:
+            link.control.reuploadScript()
+        deadline = time.monotonic() + 5.0
+        while not link.control.isProgramRunning():
+            if time.monotonic() > deadline:
+                raise RobotConnectionError(f"UR controller at {self.settings.host}: the control script does not start again")
+            time.sleep(self._period)
+        self._configure_program()
+        self.program_restarts.append(reason)
+
+    def _check_program(self, link: _Link, motion: str) -> None:
+        """A program the controller stopped mid-motion (watchdog, dashboard) ends the motion now.
+
+        Its output registers keep their last values, so the async-progress flag alone would
+        report the move as running until the move's timeout.
+        """
+        if not link.control.isProgramRunning():
+            self._mode = "idle"
+            self._raise_if_unsafe()
+            raise RobotConnectionError(f"UR controller at {self.settings.host} stopped the control script during {motion}")
 
     def _check_link(self) -> None:
         if self._lost is not None:
@@ -456,6 +497,7 @@ class UR5eRobot:
         link = self._require_link()
         while True:
             state = self._poll()
+            self._check_program(link, "moveL")
             running = link.control.getAsyncOperationProgressEx().isAsyncOperationRunning()
             if not running:
                 break
@@ -537,6 +579,7 @@ class UR5eRobot:
         try:
             while True:
                 state = self._poll()
+                self._check_program(self._require_link(), "move_until_contact")
                 if float(self._filtered @ -d) >= force_threshold_n:
                     found = True
                     break
