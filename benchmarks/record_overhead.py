@@ -1,6 +1,7 @@
 """What recording costs: the liver mission with and without run.rrd, same seed, in one process.
 
 Run: .venv/bin/python benchmarks/record_overhead.py [--repeats 3] [--mission missions/liver_followup.yaml]
+     [--profile ideal] [--set KEY=VALUE]...  (e.g. a run that gets through slice matching and imaging)
 Prints each run's wall time, the medians, their ratio (target <= 1.20) and the .rrd size
 (target < 100 MB). Runs alternate (off, on, off, on, ...) so drift on a shared machine hits
 both alike; the backend's phantom build is part of both.
@@ -23,10 +24,10 @@ from liverfsm.operator import AutoApprove
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_once(mission_path: Path, out: Path, record: bool, seed: int) -> tuple[float, str, int]:
+def run_once(mission_path: Path, out: Path, record: bool, seed: int, profile: str | None = None, overrides: list[str] | None = None) -> tuple[float, str, int]:
     """Wall seconds, outcome and .rrd bytes of one run."""
-    mission = load_mission(mission_path, [])
-    options = RunOptions(seed=seed, run_dir=out)
+    mission = load_mission(mission_path, list(overrides or []))
+    options = RunOptions(seed=seed, profile=profile, run_dir=out)
     t0 = time.perf_counter()
     result = Engine(mission, out, options=options, operator=AutoApprove(), record=record).run()
     wall = time.perf_counter() - t0
@@ -39,6 +40,8 @@ def main() -> None:
     parser.add_argument("--mission", type=Path, default=ROOT / "missions" / "liver_followup.yaml")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", choices=["ideal", "bench", "hard"], help="sim profile (default: the mission's)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="mission override, as liverfsm run")
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     walls: dict[bool, list[float]] = {False: [], True: []}
@@ -47,7 +50,7 @@ def main() -> None:
         for i in range(args.repeats):
             for record in (False, True):
                 out = Path(tmp) / f"{i}-{'rec' if record else 'norec'}"
-                wall, outcome, size = run_once(args.mission, out, record, args.seed)
+                wall, outcome, size = run_once(args.mission, out, record, args.seed, args.profile, args.set)
                 walls[record].append(wall)
                 if record:
                     sizes.append(size)

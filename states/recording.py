@@ -67,6 +67,7 @@ JPEG_QUALITY = 85
 TELEMETRY_HZ = 50.0
 FLUSH_S = 1.0
 TRAJECTORY_STEP_MM = 1.0
+TRAJECTORY_EVERY_S = 5.0  # the whole path is re-sent: not every flush
 MAX_POINTS = 20000
 US_PLANE_OFFSET_MM = 5.0  # pinhole apex this far off the image plane: a thin frame around the image
 
@@ -156,6 +157,8 @@ class Telemetry(Monitor):
         self._next_t = -math.inf
         self._flushed_t = -math.inf
         self._path: list[list[float]] = []
+        self._path_t = -math.inf
+        self._path_sent = 0
 
     def check(self, sample: Any) -> Trip | None:
         if type(sample) is not RobotTick:
@@ -179,25 +182,27 @@ class Telemetry(Monitor):
             self._send(*batch)
         return None
 
-    def flush(self) -> None:
+    def flush(self, final: bool = True) -> None:
+        """Send what is buffered now, the whole path included."""
         with self._lock:
-            batch = self._take()
+            batch = self._take(final)
         if batch is not None:
             self._send(*batch)
 
-    def _take(self) -> tuple[list[float], np.ndarray, list[float], list[list[float]] | None] | None:
-        """Empty the buffer (under the lock); the path too if it grew. Sent outside the lock."""
+    def _take(self, final: bool = False) -> tuple[list[float], np.ndarray, list[float], list[list[float]] | None] | None:
+        """Empty the buffer (under the lock); the path too if it grew (every few seconds, or ``final``). Sent outside the lock."""
         if not self._t:
             return None
         t, tcp, force = self._t, np.asarray(self._tcp, dtype=float), self._force
         self._t, self._tcp, self._force = [], [], []
         self._flushed_t = t[-1]
-        grew = False
         for p in tcp.tolist():
             if not self._path or math.dist(p, self._path[-1]) >= TRAJECTORY_STEP_MM:
                 self._path.append(p)
-                grew = True
-        return t, tcp, force, (list(self._path) if grew and len(self._path) > 1 else None)
+        send_path = len(self._path) > 1 and len(self._path) != self._path_sent and (final or t[-1] - self._path_t >= TRAJECTORY_EVERY_S)
+        if send_path:
+            self._path_t, self._path_sent = t[-1], len(self._path)
+        return t, tcp, force, (list(self._path) if send_path else None)
 
     def _send(self, t: list[float], tcp: np.ndarray, force: list[float], path: list[list[float]] | None) -> None:
         r = self.recorder
@@ -279,8 +284,6 @@ class LiverRecording:
             return
         r = self.recorder
         assert r is not None
-        if self.telemetry is not None:
-            self.telemetry.flush()  # the TCP path up to this frame first
         geometry = (tuple(frame.image.shape[:2]), tuple(frame.spacing_mm))
         if geometry != self._us_geometry:
             self._us_geometry = geometry  # type: ignore[assignment]
