@@ -1,0 +1,227 @@
+"""From per-trial results to the figures the paper reports (results.json).
+
+Success rates are averaged over trials with the best and worst trial beside them (the
+paper's table and band). Registration and segmentation scores are means over trials (the
+paper's "Avg."). Errors in mm (TRE at the targets, target-plane error after slice matching)
+are pooled over all targets of all trials: median and 90th percentile.
+"""
+
+from __future__ import annotations
+
+import platform
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, Field
+
+from liverfsm.eval.success import EPS_CURVE_MM, HEADLINE_EPS_MM
+from liverfsm.eval.trial import TrialResult, finite
+
+
+class Spread(BaseModel):
+    mean: float | None
+    min: float | None
+    max: float | None
+    n: int
+
+
+class SuccessSummary(BaseModel):
+    method: str
+    trials: int
+    trials_completed: int
+    eps_mm: list[float]
+    mean: list[float] = Field(description="fraction found at each eps, mean over trials")
+    best: list[float]
+    worst: list[float]
+    headline: dict[str, Spread] = Field(description="eps (mm, as text) -> success in percent over trials")
+    tre_median_mm: float | None
+    tre_p90_mm: float | None
+    plane_error_median_mm: float | None = Field(description="|r_x - p_x| after slice matching")
+    plane_error_p90_mm: float | None
+    plane_errors_mm: list[float] = Field(default_factory=list, description="pooled, for the plots")
+    tre_mm: list[float] = Field(default_factory=list, description="pooled, for the plots")
+
+
+class RegistrationSummary(BaseModel):
+    variant: str
+    trials: int
+    trials_ok: int
+    before: dict[str, Spread]
+    after: dict[str, Spread]
+    tre_median_mm: float | None
+    tre_p90_mm: float | None
+
+
+class SegmentationSummary(BaseModel):
+    model: str
+    kind: str
+    trials: int
+    frames: int
+    precision: Spread
+    recall: Spread
+    dice: Spread
+
+
+class Durations(BaseModel):
+    """Simulated seconds per state (median over trials) and wall seconds per trial."""
+
+    states_s: dict[str, float]
+    per_method_s: dict[str, dict[str, float]]
+    trial_wall_s: Spread
+
+
+class EvalResults(BaseModel):
+    config: dict[str, Any]
+    versions: dict[str, str]
+    profile: str
+    seeds: list[int]
+    target_seeds: list[int]
+    segmenter: dict[str, str]
+    segmentation: list[SegmentationSummary]
+    registration: dict[str, RegistrationSummary]
+    targets: dict[str, SuccessSummary]
+    durations: Durations
+    trials: list[TrialResult]
+    wall_s: float
+
+
+def spread(values: list[float | None]) -> Spread:
+    v = finite(values)
+    if not v:
+        return Spread(mean=None, min=None, max=None, n=0)
+    return Spread(mean=float(np.mean(v)), min=float(np.min(v)), max=float(np.max(v)), n=len(v))
+
+
+def _pct(values: list[float], q: float) -> float | None:
+    v = finite(values)  # type: ignore[arg-type]
+    return float(np.percentile(v, q)) if v else None
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("liverfsm", "numpy", "scipy", "SimpleITK", "torch", "opencv-python-headless"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            pass
+    try:
+        root = Path(__file__).resolve().parents[2]
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5).stdout.strip()
+        if commit:
+            out["git"] = commit + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return out
+
+
+def _success(method: str, trials: list[TrialResult]) -> SuccessSummary:
+    rows = [t.targets[method] for t in trials if method in t.targets]
+    curves = np.array([r.success for r in rows]) if rows else np.full((0, len(EPS_CURVE_MM)), np.nan)
+    eps = list(EPS_CURVE_MM)
+    headline = {}
+    for e in HEADLINE_EPS_MM:
+        k = eps.index(e)
+        headline[f"{e:g}"] = spread([100.0 * c for c in curves[:, k].tolist()])
+    tre = [s.registration_error_mm for r in rows for s in r.targets]
+    plane = [s.plane_error_mm for r in rows for s in r.targets]
+    return SuccessSummary(
+        method=method,
+        trials=len(rows),
+        trials_completed=sum(r.ok for r in rows),
+        eps_mm=eps,
+        mean=curves.mean(axis=0).tolist() if len(rows) else [],
+        best=curves.max(axis=0).tolist() if len(rows) else [],
+        worst=curves.min(axis=0).tolist() if len(rows) else [],
+        headline=headline,
+        tre_median_mm=_pct(tre, 50),  # type: ignore[arg-type]
+        tre_p90_mm=_pct(tre, 90),  # type: ignore[arg-type]
+        plane_error_median_mm=_pct(plane, 50),  # type: ignore[arg-type]
+        plane_error_p90_mm=_pct(plane, 90),  # type: ignore[arg-type]
+        plane_errors_mm=finite(plane),
+        tre_mm=finite(tre),
+    )
+
+
+def _registration(variant: str, trials: list[TrialResult]) -> RegistrationSummary:
+    rows = [t.registration[variant] for t in trials if variant in t.registration]
+    keys = ("precision", "recall", "dice")
+    tre = [e for r in rows for e in r.tre_per_target_mm]
+    return RegistrationSummary(
+        variant=variant,
+        trials=len(rows),
+        trials_ok=sum(r.ok for r in rows),
+        before={k: spread([r.before[k] if r.before else None for r in rows]) for k in keys},
+        after={k: spread([r.after[k] if r.after else None for r in rows]) for k in keys},
+        tre_median_mm=_pct(tre, 50),
+        tre_p90_mm=_pct(tre, 90),
+    )
+
+
+def _segmentation(trials: list[TrialResult]) -> list[SegmentationSummary]:
+    out = []
+    for model in ("full", "branch"):
+        rows = [s for t in trials for s in t.segmentation if s.model == model]
+        if not rows:
+            continue
+        out.append(
+            SegmentationSummary(
+                model=model,
+                kind=rows[0].kind,
+                trials=len(rows),
+                frames=sum(r.frames for r in rows),
+                precision=spread([r.precision for r in rows]),
+                recall=spread([r.recall for r in rows]),
+                dice=spread([r.dice for r in rows]),
+            )
+        )
+    return out
+
+
+def _durations(trials: list[TrialResult], methods: list[str]) -> Durations:
+    states: dict[str, list[float]] = {}
+    per_method: dict[str, dict[str, list[float]]] = {}
+    for t in trials:
+        for run in t.runs:
+            for s in run.states:
+                if s.duration_s is None or s.name == "Hold":
+                    continue
+                if run.name == "prefix" or run.name == "reg_best":
+                    states.setdefault(s.name, []).append(s.duration_s)
+                if run.name.startswith("reg_") or run.name.startswith("tgt_"):
+                    per_method.setdefault(run.name, {}).setdefault(s.name, []).append(s.duration_s)
+    return Durations(
+        states_s={k: float(np.median(v)) for k, v in states.items()},
+        per_method_s={run: {k: float(np.median(v)) for k, v in d.items()} for run, d in per_method.items()},
+        trial_wall_s=spread([t.wall_s for t in trials]),
+    )
+
+
+def aggregate(config: dict[str, Any], trials: list[TrialResult], wall_s: float) -> EvalResults:
+    methods = list(config.get("methods") or [])
+    if not methods and trials:
+        methods = trials[0].spec.methods
+    target_trials = [t for t in trials if t.spec.targets]
+    variants: list[str] = []
+    for t in trials:
+        for v in t.registration:
+            if v not in variants:
+                variants.append(v)
+    return EvalResults(
+        config=config,
+        versions=versions(),
+        profile=str(config.get("profile")),
+        seeds=[t.spec.seed for t in trials],
+        target_seeds=[t.spec.seed for t in target_trials],
+        segmenter=trials[0].segmenter if trials else {},
+        segmentation=_segmentation([t for t in trials if t.spec.segmentation]),
+        registration={v: _registration(v, [t for t in trials if t.spec.registration or t.spec.targets]) for v in variants},
+        targets={m: _success(m, target_trials) for m in methods} if target_trials else {},
+        durations=_durations(trials, methods),
+        trials=trials,
+        wall_s=wall_s,
+    )

@@ -1,0 +1,62 @@
+"""``liverfsm eval``: the paper's three experiments on the digital twin, methods side by side."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+EXPERIMENTS = ("segmentation", "registration", "targets")
+
+
+def _csv(value: str) -> list[str]:
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    """Add the ``eval`` command (entry point ``liverfsm.commands: eval``)."""
+    p = subparsers.add_parser(
+        "eval",
+        help="run the paper's experiments on the digital twin (methods side by side)",
+        description=(
+            "Segmentation and registration over --trials trials (64 acquired frames each), target imaging over "
+            "--target-trials trials x --targets targets on the paper's 10 x 10 grid; every method on the same trials. "
+            "Writes results.json, report.md and PNG plots to --out; finished trials are cached there."
+        ),
+    )
+    p.add_argument("--experiments", type=_csv, default=list(EXPERIMENTS), help="comma list of segmentation,registration,targets")
+    p.add_argument("--trials", type=int, default=10, help="trials (seeds) of the segmentation and registration experiments (paper: 10)")
+    p.add_argument("--target-trials", type=int, default=5, help="trials of the target-imaging experiment (paper: 5)")
+    p.add_argument("--targets", type=int, default=100, help="targets per trial, spread over the 10 x 10 grid (paper: 100)")
+    p.add_argument("--seed", type=int, default=0, help="base seed: trial t runs drivers.seed = seed + t")
+    p.add_argument("--profile", choices=["ideal", "bench", "hard"], default="bench")
+    p.add_argument("--methods", type=_csv, default=None, help="comma list of paper,default,no_slice_match,surface (default: all)")
+    p.add_argument("--workers", type=int, default=2, help="trials run in parallel processes (results do not depend on it)")
+    p.add_argument("--out", default="logs/eval", help="output directory (cache, results, report)")
+    p.add_argument("--mission", default=None, help="mission file (default: missions/liver_followup.yaml of this checkout)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="extra mission override for every run; repeatable")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--fresh", action="store_true", help="ignore cached trials in --out")
+    p.set_defaults(func=cmd_eval)
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from liverfsm.eval.runner import EvalConfig, run_evaluation
+
+    config = EvalConfig(
+        experiments=args.experiments,
+        trials=args.trials,
+        target_trials=args.target_trials,
+        targets=args.targets,
+        seed=args.seed,
+        profile=args.profile,
+        methods=args.methods,
+        workers=args.workers,
+        out=Path(args.out),
+        mission=args.mission,
+        overrides=list(args.set),
+        plots=not args.no_plots,
+        fresh=args.fresh,
+    )
+    results = run_evaluation(config)
+    print(f"wrote {config.out / 'results.json'} and {config.out / 'report.md'} ({results.wall_s:.0f} s)")
+    return 0

@@ -1,0 +1,302 @@
+"""One trial of the evaluation: one seed (phantom and placement), every method on it.
+
+The mission runs in pieces that share checkpoints (``Engine(resume_from=, resume_at=)``):
+
+1. ``prefix``: Contact .. Acquire once (Acquire keeps the truth labels for the segmentation
+   experiment), stopped by a route override through a zero wait ``Hold``;
+2. ``reg_<variant>``: resumed at Register, once per Register variant the methods need
+   (best, paper, surface), stopped the same way: the registration experiment;
+3. ``tgt_<method>``: resumed at SliceMatch from that variant's checkpoint with the method's
+   SliceMatch overrides, then Image (one frame per target, at r_x) and Lift: the
+   target-imaging experiment.
+
+Everything is deterministic from the seed, so a trial gives the same numbers in any process.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, Field
+
+from liverfsm.backend import RunOptions
+from liverfsm.context import load_values
+from liverfsm.engine import CHECKPOINT_DIR, Engine, RunResult
+from liverfsm.eval.methods import METHODS, REGISTRATIONS, registrations_for
+from liverfsm.eval.segmentation import SegmentationScores, score_segmentation
+from liverfsm.eval.success import EPS_CURVE_MM, success_curve
+from liverfsm.mission import load_mission
+from liverfsm.states.image import plane_distance_mm
+from liverfsm.vision.segment import package_weights_exist
+
+GRID_SHAPE = (10, 10)  # the paper's grid: 10 left-right x 10 inferior-superior
+LABELLED_ACQUIRE = "liverfsm.eval.labelled_acquire:LabelledAcquire"
+# Image's jumps between grid columns (100 mm left-right) lift off by lift_mm relative to the
+# current height and travel in the air; from the flank the crown of the body is more than the
+# default 20 mm higher, so the "air" move runs into the body and trips the 35 N force limit.
+# Until move_on_body lifts to a safe height the evaluation lifts 60 mm.
+IMAGE_MOTION = ["states.Image.params.motion={lift_mm: 60}"]
+
+
+def stop_after(state: str, continue_at: str) -> list[str]:
+    """Overrides that end a run after ``state`` (its next state stays reachable for validation)."""
+    return [
+        f"states.{state}.on.done=Hold",
+        f"states.Hold={{plugin: wait, params: {{seconds: 0}}, on: {{done: Done, failed: {continue_at}}}}}",
+    ]
+
+
+class TrialSpec(BaseModel):
+    """What one trial runs; its JSON is the cache key of the trial's result."""
+
+    seed: int
+    profile: str
+    mission: str
+    segmentation: bool = True
+    registration: bool = True
+    targets: bool = True
+    n_targets: int = 100
+    methods: list[str]
+    overrides: list[str] = Field(default_factory=list, description="extra --set overrides for every run")
+
+
+class StateTime(BaseModel):
+    name: str
+    outcome: str | None
+    duration_s: float | None = Field(description="simulated (mission clock) seconds: what a patient waits")
+    wall_s: float | None
+
+
+class RunRecord(BaseModel):
+    """One engine run of the trial."""
+
+    name: str
+    outcome: str
+    final_state: str | None
+    reason: str | None
+    wall_s: float
+    states: list[StateTime]
+
+
+class RegistrationScores(BaseModel):
+    variant: str
+    ok: bool = Field(description="Register reached done (else the mission aborted)")
+    method: str | None = None
+    before: dict[str, float] | None = None
+    after: dict[str, float] | None = None
+    quality: float | None = None
+    attempts: int | None = None
+    tre_median_mm: float | None = None
+    tre_p90_mm: float | None = None
+    tre_per_target_mm: list[float] = Field(default_factory=list)
+    wall_s: float = 0.0
+
+
+class TargetScore(BaseModel):
+    index: int
+    plane_distance_mm: float | None = Field(None, description="true distance of the image at r_x from the target (mm)")
+    inside: bool = False
+    plane_error_mm: float | None = Field(None, description="|r_x - p_x|")
+    registration_error_mm: float | None = Field(None, description="|g_hat - p|: the TRE at the target")
+    error_mm: float | None = Field(None, description="|r - p|")
+
+
+class TargetScores(BaseModel):
+    method: str
+    ok: bool = Field(description="the mission reached Done; otherwise every target counts as missed")
+    eps_mm: list[float] = Field(default_factory=lambda: list(EPS_CURVE_MM))
+    success: list[float] = Field(description="fraction found at each eps_mm")
+    targets: list[TargetScore] = Field(default_factory=list)
+    wall_s: float = 0.0
+
+
+class TrialResult(BaseModel):
+    spec: TrialSpec
+    segmenter: dict[str, str] = Field(description="model -> unet | classical (no weights shipped)")
+    prefix_ok: bool
+    acquired_frames: int | None = None
+    segmentation: list[SegmentationScores] = Field(default_factory=list)
+    registration: dict[str, RegistrationScores] = Field(default_factory=dict)
+    targets: dict[str, TargetScores] = Field(default_factory=dict)
+    runs: list[RunRecord] = Field(default_factory=list)
+    wall_s: float = 0.0
+
+
+def grid_targets_ct_mm(seed: int, n_targets: int) -> np.ndarray:
+    """The paper's 10 x 10 grid on this seed's phantom; fewer targets are spread over it evenly."""
+    from liverfsm.drivers.sim.phantom import make_phantom
+
+    grid = make_phantom(seed).target_grid_ct_mm(n_lr=GRID_SHAPE[0], n_is=GRID_SHAPE[1])
+    if n_targets >= len(grid):
+        return grid
+    idx = np.unique(np.round(np.linspace(0, len(grid) - 1, n_targets)).astype(int))
+    return grid[idx]
+
+
+def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from: Path | None = None, resume_at: str | None = None) -> tuple[RunResult, dict[str, Any]]:
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    mission = load_mission(spec.mission, [*spec.overrides, *overrides])
+    options = RunOptions(seed=spec.seed, profile=spec.profile, run_dir=folder)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the segmenter fallback, once per state
+        result = Engine(mission, folder, options=options, record=False, resume_from=resume_from, resume_at=resume_at).run()
+    summary = json.loads((folder / "summary.json").read_text())
+    return result, summary
+
+
+def _record(name: str, result: RunResult, summary: dict[str, Any]) -> RunRecord:
+    return RunRecord(
+        name=name,
+        outcome=result.outcome,
+        final_state=result.final_state,
+        reason=result.reason,
+        wall_s=float(summary.get("wall_s") or 0.0),
+        states=[StateTime(name=s["name"], outcome=s.get("outcome"), duration_s=s.get("duration_s"), wall_s=s.get("wall_s")) for s in summary["states"]],
+    )
+
+
+def _completed(summary: dict[str, Any], state: str) -> bool:
+    return any(s["name"] == state and s.get("outcome") == "done" for s in summary["states"])
+
+
+def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
+    """Run every piece of one trial under ``folder`` and score it."""
+    t0 = time.monotonic()
+    folder.mkdir(parents=True, exist_ok=True)
+    targets_csv = folder / "targets.csv"
+    grid = grid_targets_ct_mm(spec.seed, spec.n_targets)
+    np.savetxt(targets_csv, grid, delimiter=",", header="x_mm,y_mm,z_mm (CT LPS): the evaluation grid", fmt="%.4f")
+    base = [f"inputs.targets={{file: {targets_csv.resolve()}}}"]
+    out = TrialResult(
+        spec=spec,
+        segmenter={m: ("unet" if package_weights_exist(m) else "classical") for m in ("full", "branch")},  # type: ignore[arg-type]
+        prefix_ok=False,
+    )
+
+    # 1. Contact .. Acquire
+    prefix_dir = folder / "prefix"
+    prefix_set = [*base, *stop_after("Acquire", "Register")]
+    if spec.segmentation:
+        prefix_set.append(f"states.Acquire.plugin={LABELLED_ACQUIRE}")
+    result, summary = _engine_run(spec, prefix_dir, prefix_set)
+    out.runs.append(_record("prefix", result, summary))
+    out.prefix_ok = result.outcome == "success" and _completed(summary, "Acquire")
+    if not out.prefix_ok:
+        out.registration = {v: RegistrationScores(variant=v, ok=False) for v in registrations_for(spec.methods)} if spec.registration or spec.targets else {}
+        out.targets = {m: _missed(m, len(grid)) for m in spec.methods} if spec.targets else {}
+        out.wall_s = time.monotonic() - t0
+        return out
+    values = load_values(prefix_dir / CHECKPOINT_DIR)
+    out.acquired_frames = int(values.get("acquired_slices", 0))
+    if spec.segmentation and "acquired_labels_full" in values:
+        frames = values["acquired_frames"]
+        out.segmentation = [
+            score_segmentation("full", frames, values["acquired_labels_full"]),
+            score_segmentation("branch", frames, values["acquired_labels_branch"]),
+        ]
+    del values
+
+    # 2. Register, once per variant
+    reg_dirs: dict[str, Path] = {}
+    if spec.registration or spec.targets:
+        for variant in registrations_for(spec.methods):
+            reg_dir = folder / f"reg_{variant}"
+            result, summary = _engine_run(spec, reg_dir, [*base, *REGISTRATIONS[variant], *stop_after("Register", "SliceMatch")], prefix_dir, "Register")
+            out.runs.append(_record(f"reg_{variant}", result, summary))
+            scores = _registration_scores(variant, summary, _completed(summary, "Register"))
+            out.registration[variant] = scores
+            if scores.ok:
+                reg_dirs[variant] = reg_dir
+
+    # 3. SliceMatch, Image, Lift, once per method
+    if spec.targets:
+        image_set = ["states.Image.params.eps_mm=0", "states.Image.params.save_png=true", *IMAGE_MOTION]
+        for name in spec.methods:
+            m = METHODS[name]
+            if m.registration not in reg_dirs:
+                out.targets[name] = _missed(name, len(grid))
+                continue
+            tgt_dir = folder / f"tgt_{name}"
+            result, summary = _engine_run(
+                spec, tgt_dir, [*base, *REGISTRATIONS[m.registration], *m.slice_match, *image_set], reg_dirs[m.registration], "SliceMatch"
+            )
+            out.runs.append(_record(f"tgt_{name}", result, summary))
+            out.targets[name] = _target_scores(name, tgt_dir, summary, result.outcome == "success", len(grid))
+    out.wall_s = time.monotonic() - t0
+    return out
+
+
+def _missed(method: str, n: int) -> TargetScores:
+    return TargetScores(method=method, ok=False, success=[0.0] * len(EPS_CURVE_MM), targets=[TargetScore(index=i) for i in range(n)])
+
+
+def _registration_scores(variant: str, summary: dict[str, Any], ok: bool) -> RegistrationScores:
+    reg = summary.get("registration") or {}
+    tre = reg.get("tre_mm") or {}
+    keys = ("precision", "recall", "dice")
+    return RegistrationScores(
+        variant=variant,
+        ok=ok,
+        method=reg.get("method"),
+        before={k: float(reg["before"][k]) for k in keys} if "before" in reg else None,
+        after={k: float(reg["after"][k]) for k in keys} if "after" in reg else None,
+        quality=reg.get("quality"),
+        attempts=reg.get("attempt"),
+        tre_median_mm=tre.get("median"),
+        tre_p90_mm=tre.get("p90"),
+        tre_per_target_mm=list(tre.get("per_target", [])),
+        wall_s=float(summary.get("wall_s") or 0.0),
+    )
+
+
+def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool, n: int) -> TargetScores:
+    """Per target: the true plane distance of the frame at r_x (poses.json) and whether it is in view."""
+    if not ok or not summary.get("targets"):
+        return _missed(method, n)
+    scores = []
+    for t in summary["targets"]:
+        folder = run_dir / "images" / f"target_{t['index']:03d}"
+        poses = json.loads((folder / "poses.json").read_text())
+        centre = min(poses, key=lambda e: abs(e["offset_mm"]))
+        shape = cv2.imread(str(folder / centre["png"]), cv2.IMREAD_UNCHANGED).shape[:2]
+        spacing = _spacing(run_dir)
+        _, inside = plane_distance_mm(np.asarray(centre["T_base_from_probe"]), np.asarray(t["truth_mm"]), shape, spacing)
+        scores.append(
+            TargetScore(
+                index=t["index"],
+                plane_distance_mm=centre.get("true_plane_distance_mm"),
+                inside=inside,
+                plane_error_mm=t.get("plane_error_mm"),
+                registration_error_mm=t.get("registration_error_mm"),
+                error_mm=t.get("error_mm"),
+            )
+        )
+    return TargetScores(
+        method=method,
+        ok=True,
+        success=success_curve([s.plane_distance_mm for s in scores], [s.inside for s in scores]),
+        targets=scores,
+        wall_s=float(summary.get("wall_s") or 0.0),
+    )
+
+
+def _spacing(run_dir: Path) -> tuple[float, float]:
+    """The probe's pixel spacing, from the run's checkpointed frames' calibration (sim: the profile's)."""
+    from liverfsm.drivers.sim.ultrasound import ultrasound_params_for
+
+    profile = json.loads((run_dir / "summary.json").read_text()).get("profile") or "bench"
+    return tuple(float(s) for s in ultrasound_params_for(profile).spacing_mm)  # type: ignore[return-value]
+
+
+def finite(values: list[float | None]) -> list[float]:
+    return [float(v) for v in values if v is not None and math.isfinite(v)]
