@@ -113,6 +113,7 @@ class Engine:
         self._in_safe_state = False
         self._awaiting_operator = False
         self._abort: CancelReason | None = None
+        self._routed_to_safe: str | None = None  # "State: outcome" that sent a run to its safe state
         self._input_keys: set[str] = set()
         self._model = _Model()
         self.machine = Machine(
@@ -196,7 +197,9 @@ class Engine:
                 outcome = "aborted" if self._abort is not None else spec.terminal
                 code = EXIT_SUCCESS if outcome == "success" else EXIT_FAILURE
                 self.recorder.event("terminal", state=current, terminal=spec.terminal)
-                return self._finish(outcome, current, self._abort.detail if self._abort else None, code, wall0)
+                # a failure names why: the abort, else the outcome that routed the run to its safe state
+                reason = self._abort.detail if self._abort else self._routed_to_safe if spec.terminal == "failure" else None
+                return self._finish(outcome, current, reason, code, wall0)
             is_safe = current == m.safe_state
             if spec.approve and not is_safe and not self._approved(current, spec.description or (spec.plugin or "")):
                 self._abort = CancelReason(kind="operator", detail=f"operator declined {current}")
@@ -219,6 +222,8 @@ class Engine:
             if trigger == "abort" and self._abort is None:
                 self._abort = reason
             nxt = self._fire(trigger, current)
+            if nxt == m.safe_state and not is_safe and self._abort is None and self._routed_to_safe is None:
+                self._routed_to_safe = f"{current}: {record.outcome}"
             if trigger != "abort" and not is_safe:
                 self._checkpoint(ctx, resources, current, trigger, nxt)
             current = nxt
