@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
 import sys
+import threading
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -301,11 +303,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _exit_past_abandoned_states(code: int) -> None:
+    """Exit now with ``code`` if a state's worker was abandoned (it ignored its cancel) and still runs.
+
+    Interpreter shutdown would kill that daemon thread inside whatever native code it is in
+    (ITK, torch): glibc aborts with "FATAL: exception not rethrown" and the process dies of
+    SIGABRT instead of exiting 143 after a SIGTERM. Every run file is finalized by now.
+    """
+    if any(t.daemon and t.is_alive() and t.name.startswith("state-") for t in threading.enumerate()):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args) or 0)
+        code = int(args.func(args) or 0)
+        if argv is None:  # run as the program, not called from Python
+            _exit_past_abandoned_states(code)
+        return code
     except SourceError as exc:
         return _print_problems(exc)
     except (FileNotFoundError, ValueError) as exc:
