@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 import scipy.fft
@@ -412,7 +412,13 @@ def _global_translation(us_pts: np.ndarray, fov_pts: np.ndarray, ct: _CtRaster, 
 
 
 def _chamfer_register(
-    h_us: sitk.Image, h_ct: sitk.Image, s: RegistrationSettings, R_prior: np.ndarray, g_us: np.ndarray, g_ct: np.ndarray
+    h_us: sitk.Image,
+    h_ct: sitk.Image,
+    s: RegistrationSettings,
+    R_prior: np.ndarray,
+    g_us: np.ndarray,
+    g_ct: np.ndarray,
+    check: Callable[[], None] = lambda: None,
 ) -> tuple[np.ndarray, float, int, float, _Chamfer]:
     """Returns (T_ct_from_us, cost, evaluations, start yaw deg, the cost model)."""
     rng = np.random.default_rng(s.seed)
@@ -422,6 +428,7 @@ def _chamfer_register(
         fov = _fov_points(cham.fov_image, s.global_spacing_mm / 2.0)
         ct_raster = _CtRaster(cham.ct_pts_all, s.global_spacing_mm)
     for yaw in s.yaw_starts_deg:
+        check()
         R_ct_from_base = (rot_z(np.radians(yaw)) @ R_prior).T
         if s.global_search:
             t, dice = _global_translation(cham.us_pts_all, fov, ct_raster, R_ct_from_base)
@@ -437,8 +444,12 @@ def _chamfer_register(
         for cap in (2.0 * s.robust_mm, s.robust_mm):
             cham.cap = cap
             centre = apply(T, g_us)
+            def cost(x: np.ndarray, centre: np.ndarray = centre, T: np.ndarray = T) -> float:
+                check()  # a cancelled state stops within one cost evaluation
+                return cham.cost(_params_to_T(x, centre, T))
+
             res = scipy.optimize.minimize(
-                lambda x: cham.cost(_params_to_T(x, centre, T)),
+                cost,
                 np.zeros(6),
                 method="Powell",
                 options={"xtol": 1e-2, "ftol": 1e-5, "maxfev": s.max_evaluations},
@@ -462,13 +473,16 @@ def register(
     *,
     T_base_from_us: np.ndarray | None = None,
     R_base_from_ct_prior: np.ndarray | None = None,
+    check: Callable[[], None] = lambda: None,
 ) -> RegistrationResult:
     """Algorithm 4: the mapping ``T_base_from_ct`` from H_US (base frame) and H_CT (CT frame).
 
     ``T_base_from_us`` is the paper's ^pT_u, identity when H_US was built by
     :func:`liverfsm.vision.volume.stack_masks` (its physical space is the base frame).
     ``R_base_from_ct_prior`` is the nominal orientation of the CT on the table (identity:
-    CT axes along base axes); the yaw starts perturb it about base z.
+    CT axes along base axes); the yaw starts perturb it about base z. ``check`` is called
+    between starts and cost evaluations (a state passes its cancel check, so a timeout or a
+    signal stops the registration instead of waiting for it).
     """
     s = settings or best_settings()
     t0 = time.perf_counter()
@@ -492,6 +506,7 @@ def register(
     if s.method == "intensity":
         best: tuple[float, np.ndarray, int, float] | None = None
         for yaw in s.yaw_starts_deg:
+            check()
             R = rot_z(np.radians(yaw)) @ R_prior
             T_uc, value, iters = _intensity_register(ct_c, h_prime, s, R, g_ct)
             if best is None or value < best[0]:
@@ -499,7 +514,7 @@ def register(
         assert best is not None
         metric_value, T_uc, iterations, yaw0 = best
     else:
-        T_ct_from_base, metric_value, iterations, yaw0, cham = _chamfer_register(h_us, h_ct, s, R_prior, g_us, g_ct)
+        T_ct_from_base, metric_value, iterations, yaw0, cham = _chamfer_register(h_us, h_ct, s, R_prior, g_us, g_ct, check)
         # H' = H_US + (g_CT - g_US), so uT_c = Translation(g_CT - g_US) o T_base_from_ct
         T_uc = translation(g_ct - g_us) @ invert(T_ct_from_base)
 
