@@ -54,7 +54,9 @@ class Register(State):
             settings = settings.model_copy(update={"yaw_starts_deg": [y + shift for y in settings.yaw_starts_deg], "seed": ctx.attempt})
         ctx.check()
         hv = hv_volume_from_labels(ctx.get("hv_label"))
-        result: RegistrationResult = register(ctx.get("h_us"), hv, settings, R_base_from_ct_prior=np.asarray(p.R_base_from_ct))
+        result: RegistrationResult = register(
+            ctx.get("h_us"), hv, settings, R_base_from_ct_prior=np.asarray(p.R_base_from_ct), check=ctx.check
+        )
         ctx.check()
         ctx.set("registration", result)
         ctx.log(
