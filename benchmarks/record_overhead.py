@@ -24,15 +24,15 @@ from liverfsm.operator import AutoApprove
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def run_once(mission_path: Path, out: Path, record: bool, seed: int, profile: str | None = None, overrides: list[str] | None = None) -> tuple[float, str, int]:
-    """Wall seconds, outcome and .rrd bytes of one run."""
+def run_once(mission_path: Path, out: Path, record: bool, seed: int, profile: str | None = None, overrides: list[str] | None = None) -> tuple[float, float, str, int]:
+    """Wall and CPU seconds (all threads of this process, rerun's writer included), outcome and .rrd bytes of one run."""
     mission = load_mission(mission_path, list(overrides or []))
     options = RunOptions(seed=seed, profile=profile, run_dir=out)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     result = Engine(mission, out, options=options, operator=AutoApprove(), record=record).run()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     rrd = out / "run.rrd"
-    return wall, f"{result.outcome}@{result.final_state}", rrd.stat().st_size if rrd.exists() else 0
+    return wall, cpu, f"{result.outcome}@{result.final_state}", rrd.stat().st_size if rrd.exists() else 0
 
 
 def main() -> None:
@@ -45,18 +45,22 @@ def main() -> None:
     args = parser.parse_args()
     warnings.simplefilter("ignore")
     walls: dict[bool, list[float]] = {False: [], True: []}
+    cpus: dict[bool, list[float]] = {False: [], True: []}
     sizes: list[int] = []
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.repeats):
             for record in (False, True):
                 out = Path(tmp) / f"{i}-{'rec' if record else 'norec'}"
-                wall, outcome, size = run_once(args.mission, out, record, args.seed, args.profile, args.set)
+                wall, cpu, outcome, size = run_once(args.mission, out, record, args.seed, args.profile, args.set)
                 walls[record].append(wall)
+                cpus[record].append(cpu)
                 if record:
                     sizes.append(size)
-                print(f"run {i} {'record   ' if record else 'no-record'}: {wall:6.2f} s  {outcome}" + (f"  run.rrd {size / 1e6:.1f} MB" if record else ""), flush=True)
+                print(f"run {i} {'record   ' if record else 'no-record'}: {wall:6.2f} s wall, {cpu:6.2f} s CPU  {outcome}" + (f"  run.rrd {size / 1e6:.1f} MB" if record else ""), flush=True)
     off, on = statistics.median(walls[False]), statistics.median(walls[True])
     print(f"median wall: no-record {off:.2f} s, record {on:.2f} s; ratio {on / off:.3f} (target <= 1.20)")
+    c_off, c_on = statistics.median(cpus[False]), statistics.median(cpus[True])
+    print(f"median CPU:  no-record {c_off:.2f} s, record {c_on:.2f} s; ratio {c_on / c_off:.3f} (steadier than wall on a shared machine)")
     print(f"run.rrd: median {statistics.median(sizes) / 1e6:.1f} MB, largest {max(sizes) / 1e6:.1f} MB (target < 100 MB)")
 
 
