@@ -286,11 +286,12 @@ class UR5eRobot:
     def _monitor(self) -> None:
         next_t = time.monotonic()
         last_ts = -1.0
-        kick_every = (
-            max(1, int(self.settings.rtde_frequency_hz / (4.0 * self.settings.controller_watchdog_hz)))
-            if self.settings.controller_watchdog_hz
-            else 0
-        )
+        # kick the controller's watchdog by the clock, four times per its period: counting
+        # states instead stretches the kicks past the period when the state rate drops (a
+        # busy machine), and the controller then stops the program under a healthy client
+        hz = self.settings.controller_watchdog_hz
+        kick_period = 1.0 / (4.0 * hz) if hz else None
+        last_kick = time.monotonic()
         last_cycle = time.monotonic()
         while not self._stop_thread.is_set():
             now = time.monotonic()
@@ -311,6 +312,8 @@ class UR5eRobot:
                         log.error("UR controller at %s: %s", self.settings.host, self._lost)
                     self._state_event.set()
                     continue
+                if kick_period is not None and time.monotonic() - last_kick >= kick_period and self._kick(link):
+                    last_kick = time.monotonic()
                 ts = link.receive.getTimestamp()
                 if ts == last_ts:
                     continue
@@ -344,13 +347,18 @@ class UR5eRobot:
                         record = ReactionRecord(trip, state.t_mono)
                         self.reactions.append(record)
                         self._halt(record)
-            if kick_every and self._ticks % kick_every == 0 and self._cmd_lock.acquire(blocking=False):
-                try:
-                    link.control.kickWatchdog()
-                except RuntimeError:
-                    pass
-                finally:
-                    self._cmd_lock.release()
+
+    def _kick(self, link: _Link) -> bool:
+        """Kick the controller-side watchdog unless a command holds the link (it kicks too); True when sent."""
+        if not self._cmd_lock.acquire(blocking=False):
+            return False
+        try:
+            link.control.kickWatchdog()
+        except RuntimeError:
+            return False
+        finally:
+            self._cmd_lock.release()
+        return True
 
     def _halt(self, record: ReactionRecord | None = None) -> None:
         """Stop whatever moves, from any thread; later sends of the running motion are refused."""
