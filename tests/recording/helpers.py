@@ -46,8 +46,12 @@ def events(run_dir: Path) -> list[dict[str, Any]]:
 
 def context_value(run_dir: Path, key: str) -> Any:
     doc = json.loads((Path(run_dir) / "checkpoint" / "context.json").read_text())
-    value = doc[key]
-    return value["data"] if isinstance(value, dict) and "__model__" in value else value
+    def decode(value: Any) -> Any:
+        if isinstance(value, list):
+            return [decode(v) for v in value]
+        return value["data"] if isinstance(value, dict) and "__model__" in value else value
+
+    return decode(doc[key])
 
 
 def verify(rrd: Path) -> subprocess.CompletedProcess:

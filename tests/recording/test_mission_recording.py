@@ -53,8 +53,23 @@ def test_entity_layout(full: tuple[Path, Rrd]) -> None:
     assert _done(run_dir, "Register"), "the mission must get past registration for this test"
     expected = ALWAYS | AFTER_ACQUIRE | AFTER_REGISTER
     if _done(run_dir, "SliceMatch"):
-        expected |= {"world/targets/estimate", "plots/slice_match/target_00"}
+        n_targets = len(context_value(run_dir, "target_estimates"))
+        expected |= {"world/targets/estimate"} | {f"plots/slice_match/target_{i:02d}" for i in range(n_targets)}
     assert expected <= rrd.entities(), sorted(expected - rrd.entities())
+
+
+def test_imaged_frames_are_logged_without_a_stale_mask(full: tuple[Path, Rrd]) -> None:
+    run_dir, rrd = full
+    if not _done(run_dir, "Image"):
+        pytest.skip("the mission did not reach Image")
+    image_step = next(e["seq"] for e in events(run_dir) if e["kind"] == "state_entered" and e["state"] == "Image")
+    images = [t["frame"] for t, _ in rrd.rows("world/probe/us/image", "EncodedImage:blob") if t["step"] == image_step]
+    expected = sum(r["images"] for r in context_value(run_dir, "target_results"))
+    assert len(images) == expected
+    masks = [t["frame"] for t, _ in rrd.rows("world/probe/us/mask", "SegmentationImage:buffer") if t["step"] == image_step]
+    assert masks == []  # Image does not segment: each of its frames clears the mask
+    cleared = {t["frame"] for t, _ in rrd.rows("world/probe/us/mask", "Clear:is_recursive") if t["step"] == image_step}
+    assert cleared == set(images)
 
 
 def test_one_us_frame_and_mask_per_acquisition_step(full: tuple[Path, Rrd]) -> None:
