@@ -1,0 +1,86 @@
+"""Soak: 50 consecutive sim missions in one process (25 without a recording, then 25 with).
+
+Bounds, after 5 warm-up runs that fill import and allocator caches:
+
+- without a recording: RSS grows by at most ``RSS_BOUND_MB`` over the remaining runs and by
+  no more than ``SLOPE_BOUND_MB`` per run (least squares); native threads end where they began;
+- always: open file descriptors and Python threads end where they began (every run's
+  events.jsonl and run.rrd closed, no worker left behind);
+- with a recording: a KNOWN leak in rerun 0.41 (rerun-io/rerun#2116: a Python-made
+  RecordingStream is only disconnected, never dropped, so its batcher and sink threads live
+  on): each recorded run leaves native threads and their malloc arenas behind. Bounded here
+  at ``REC_THREADS_PER_RUN`` threads and ``REC_SLOPE_BOUND_MB`` MiB per run so it cannot get
+  worse unnoticed; a process that runs many recorded missions (an evaluation) should record
+  each in its own process until rerun drops them.
+
+The figures are printed (``-s``) and written to ``logs/reliability/soak.md``.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from pathlib import Path
+
+import numpy as np
+import psutil
+import pytest
+
+from liverfsm.backend import RunOptions
+from liverfsm.engine import Engine
+from liverfsm.mission import load_mission
+from tests.engine.helpers import REPO, read_summary
+
+MISSION = Path(__file__).with_name("soak_mission.yaml")
+RUNS = 50
+WARMUP = 5
+RSS_BOUND_MB = 60.0
+SLOPE_BOUND_MB = 1.0
+REC_THREADS_PER_RUN = 8
+REC_SLOPE_BOUND_MB = 25.0
+
+
+def _fds() -> int:
+    return len(os.listdir("/proc/self/fd"))
+
+
+@pytest.mark.slow
+def test_fifty_missions_in_one_process_do_not_leak(tmp_path: Path):
+    proc = psutil.Process()
+    rss, fds, threads, native, outcomes = [], [], [], [], []
+    for i in range(RUNS):
+        record = i >= RUNS // 2
+        out = tmp_path / f"run{i:02d}"
+        mission = load_mission(MISSION)
+        result = Engine(mission, out, options=RunOptions(run_dir=out), record=record).run()
+        outcomes.append(result.outcome)
+        assert read_summary(out)["outcome"] == result.outcome
+        assert (out / "run.rrd").exists() == record
+        rss.append(proc.memory_info().rss / 2**20)
+        fds.append(_fds())
+        threads.append(threading.active_count())
+        native.append(proc.num_threads())
+    assert outcomes == ["success"] * RUNS
+    # compare like with like: the recording runs against the first recording runs
+    half = RUNS // 2
+    growth_plain = max(rss[WARMUP:half]) - rss[WARMUP]
+    slope_plain = float(np.polyfit(np.arange(WARMUP, half), rss[WARMUP:half], 1)[0])
+    slope_rec = float(np.polyfit(np.arange(half, RUNS), rss[half:], 1)[0])
+    threads_per_rec = (native[-1] - native[half - 1]) / (RUNS - half)
+    report = (
+        "| runs | RSS first / after warm-up / end of plain / last (MiB) | plain: growth after warm-up, slope | "
+        "recording: slope, native threads per run | fds first / last / max | Python threads first / last | native threads first / end of plain / last |\n"
+        "|---|---|---|---|---|---|---|\n"
+        f"| {RUNS} ({half} plain, {RUNS - half} recording) | {rss[0]:.0f} / {rss[WARMUP]:.0f} / {rss[half - 1]:.0f} / {rss[-1]:.0f} "
+        f"| {growth_plain:.1f} MiB, {slope_plain:.2f} MiB/run | {slope_rec:.2f} MiB/run, {threads_per_rec:.1f} "
+        f"| {fds[0]} / {fds[-1]} / {max(fds)} | {threads[0]} / {threads[-1]} | {native[0]} / {native[half - 1]} / {native[-1]} |\n"
+    )
+    logs = REPO / "logs" / "reliability"
+    logs.mkdir(parents=True, exist_ok=True)
+    (logs / "soak.md").write_text(report)
+    print("\n" + report)
+    assert growth_plain <= RSS_BOUND_MB and slope_plain <= SLOPE_BOUND_MB, rss
+    assert native[half - 1] <= native[0], native
+    assert fds[-1] <= fds[0] + 1 and max(fds) <= fds[0] + 8, fds
+    assert threads[-1] <= threads[0], threads
+    assert threads_per_rec <= REC_THREADS_PER_RUN and slope_rec <= REC_SLOPE_BOUND_MB, (native, rss)
