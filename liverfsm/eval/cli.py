@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import shlex
 from pathlib import Path
 
 EXPERIMENTS = ("segmentation", "registration", "targets")
@@ -36,7 +37,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="extra mission override for every run; repeatable")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--fresh", action="store_true", help="ignore cached trials in --out")
+    p.add_argument("--doc", default=None, help="also write the report (no plots) to this file, e.g. docs/evaluation.md")
     p.set_defaults(func=cmd_eval)
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command line that regenerates this evaluation (for the --doc report)."""
+    parts = ["liverfsm", "eval", "--profile", args.profile, "--seed", str(args.seed), "--trials", str(args.trials),
+             "--target-trials", str(args.target_trials), "--targets", str(args.targets), "--experiments", ",".join(args.experiments)]
+    if args.methods:
+        parts += ["--methods", ",".join(args.methods)]
+    for item in args.set:
+        parts += ["--set", item]
+    parts += ["--workers", str(args.workers), "--out", args.out, "--doc", args.doc]
+    return " ".join(shlex.quote(p) for p in parts)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -56,6 +70,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         overrides=list(args.set),
         plots=not args.no_plots,
         fresh=args.fresh,
+        doc=Path(args.doc) if args.doc else None,
+        command=_command(args) if args.doc else None,
     )
     results = run_evaluation(config)
     print(f"wrote {config.out / 'results.json'} and {config.out / 'report.md'} ({results.wall_s:.0f} s)")

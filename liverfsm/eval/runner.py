@@ -48,6 +48,8 @@ class EvalConfig(BaseModel):
     overrides: list[str] = Field(default_factory=list)
     plots: bool = True
     fresh: bool = False
+    doc: Path | None = Field(None, description="also write the report (without plots) here, e.g. docs/evaluation.md")
+    command: str | None = Field(None, description="the command line, quoted in the --doc report")
 
     @field_validator("experiments")
     @classmethod
@@ -193,7 +195,9 @@ def run_evaluation(config: EvalConfig) -> EvalResults:
     results = aggregate(config.model_dump(mode="json"), trials, wall_s=time.monotonic() - t0)
     (config.out / "results.json").write_text(results.model_dump_json(indent=1))
     plots = write_plots(results, config.out) if config.plots else []
-    write_report(results, config.out, plots)
+    write_report(results, config.out / "report.md", plots)
+    if config.doc is not None:
+        write_report(results, config.doc, [], command=config.command)
     (config.out / "results.json").write_text(results.model_dump_json(indent=1))
     return results
 

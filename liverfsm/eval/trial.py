@@ -44,6 +44,12 @@ LABELLED_ACQUIRE = "liverfsm.eval.labelled_acquire:LabelledAcquire"
 # default 20 mm higher, so the "air" move runs into the body and trips the 35 N force limit.
 # Until move_on_body lifts to a safe height the evaluation lifts 60 mm.
 IMAGE_MOTION = ["states.Image.params.motion={lift_mm: 60}"]
+# The mission's timeouts are sized for its handful of default targets on an idle machine, and
+# they count wall time as well as mission time: 100 targets take SliceMatch and Image past
+# 900 s of mission time, and a loaded machine takes the paper's registration past 180 s of wall
+# time. An evaluation whose numbers depended on the machine's load would not be one.
+TIMEOUTS = [f"states.{name}.timeout_s={s}" for name, s in (("Register", 3600), ("SliceMatch", 14400), ("Image", 14400))]
+EVAL_VERSION = 2  # bump when a change here alters the numbers: cached trials of another version rerun
 
 
 def stop_after(state: str, continue_at: str) -> list[str]:
@@ -57,6 +63,7 @@ def stop_after(state: str, continue_at: str) -> list[str]:
 class TrialSpec(BaseModel):
     """What one trial runs; its JSON is the cache key of the trial's result."""
 
+    version: int = EVAL_VERSION
     seed: int
     profile: str
     mission: str
@@ -145,11 +152,13 @@ def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
-    mission = load_mission(spec.mission, [*spec.overrides, *overrides])
+    mission = load_mission(spec.mission, [*TIMEOUTS, *spec.overrides, *overrides])
     options = RunOptions(seed=spec.seed, profile=spec.profile, run_dir=folder)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the segmenter fallback, once per state
         result = Engine(mission, folder, options=options, record=False, resume_from=resume_from, resume_at=resume_at).run()
+    if result.exit_code in (130, 143):  # Ctrl-C / SIGTERM: stop the trial, keep what is cached
+        raise KeyboardInterrupt(f"{folder.name}: {result.reason}")
     summary = json.loads((folder / "summary.json").read_text())
     return result, summary
 

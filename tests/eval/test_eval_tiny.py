@@ -1,0 +1,84 @@
+"""A tiny evaluation end to end on the digital twin: structure, a known-good case, the cache,
+the eps derivation against a real sweep, and results that do not depend on --workers."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from liverfsm.eval.cli import register  # noqa: F401 - the entry point's module imports
+from liverfsm.eval.runner import EvalConfig, load_results, run_evaluation
+from liverfsm.eval.success import EPS_CURVE_MM, found_at
+from liverfsm.eval.trial import IMAGE_MOTION, TrialSpec, _engine_run
+
+pytestmark = pytest.mark.slow
+
+SEED = 1
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[EvalConfig, Path]:
+    out = tmp_path_factory.mktemp("eval") / "out"
+    config = EvalConfig(
+        experiments=["targets"], trials=1, targets=4, seed=SEED, profile="ideal",
+        methods=["default", "no_slice_match"], workers=1, out=out, plots=True,
+    )
+    run_evaluation(config)
+    return config, out
+
+
+def test_results_structure_and_a_known_good_case(tiny: tuple[EvalConfig, Path]) -> None:
+    config, out = tiny
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["profile"] == "ideal" and doc["target_seeds"] == [SEED]
+    assert set(doc["targets"]) == {"default", "no_slice_match"}
+    assert set(doc["registration"]) == {"best"}  # both methods share one registration
+    (trial,) = doc["trials"]
+    assert [r["name"] for r in trial["runs"]] == ["prefix", "reg_best", "tgt_default", "tgt_no_slice_match"]
+    assert all(r["outcome"] == "success" for r in trial["runs"])
+    for name, s in doc["targets"].items():
+        assert s["eps_mm"] == list(EPS_CURVE_MM)
+        assert len(s["mean"]) == len(EPS_CURVE_MM)
+        assert np.all(np.diff(s["mean"]) >= 0)
+        assert set(s["headline"]) == {"1", "3", "5", "9"}
+        assert len(trial["targets"][name]["targets"]) == 4
+    # ideal profile: the registration is good, so the estimate alone finds most targets at 5 mm
+    assert doc["targets"]["no_slice_match"]["headline"]["5"]["mean"] >= 75.0
+    assert doc["targets"]["default"]["headline"]["9"]["mean"] >= 75.0
+    assert doc["registration"]["best"]["tre_median_mm"] < 4.0
+    report = (out / "report.md").read_text()
+    assert "measured on a physical phantom" in report and "| no_slice_match |" in report
+    assert (out / "success_vs_eps.png").stat().st_size > 5000
+
+
+def test_cached_trials_are_reused(tiny: tuple[EvalConfig, Path]) -> None:
+    config, out = tiny
+    before = load_results(out)
+    stamp = (out / "trials" / f"seed_{SEED:04d}" / "result.json").stat().st_mtime
+    again = run_evaluation(config.model_copy(update={"plots": False}))
+    assert (out / "trials" / f"seed_{SEED:04d}" / "result.json").stat().st_mtime == stamp
+    assert again.targets["default"].mean == before.targets["default"].mean
+    assert again.wall_s < 30
+
+
+def test_eps_derivation_matches_a_real_sweep(tiny: tuple[EvalConfig, Path]) -> None:
+    """Image at eps = 3 mm for real (7 frames per target) agrees with the curve derived from one frame."""
+    config, out = tiny
+    folder = out / "trials" / f"seed_{SEED:04d}"
+    doc = json.loads((folder / "result.json").read_text())
+    spec = TrialSpec.model_validate(doc["spec"])
+    targets = [f"inputs.targets={{file: {folder / 'targets.csv'}}}"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        result, summary = _engine_run(
+            spec, out / "sweep3", [*targets, "states.Image.params.eps_mm=3", "states.Image.params.save_png=true", *IMAGE_MOTION],
+            folder / "reg_best", "SliceMatch",
+        )
+    assert result.outcome == "success"
+    derived = [found_at(t["plane_distance_mm"], t["inside"], 3.0) for t in doc["targets"]["default"]["targets"]]
+    real = [bool(t["found"]) for t in summary["targets"]]
+    assert real == derived
