@@ -306,8 +306,9 @@ class ControlScript:
             return
         if self.watchdog_hz is not None:
             last = self.ctl.in_reg_time.get(f"input_int_register_{self.off_i}", self.ctl.start_t)
-            if time.monotonic() - last > 1.0 / self.watchdog_hz:
-                self.ctl.log("rtde_watchdog", min_hz=self.watchdog_hz)
+            age = time.monotonic() - last
+            if age > 1.0 / self.watchdog_hz:
+                self.ctl.log("rtde_watchdog", min_hz=self.watchdog_hz, age_s=round(age, 4), tick_gap_s=round(self.ctl.last_tick_t - self.ctl.prev_tick_t, 4))
                 self.stop_program("RTDE watchdog: input_int_register not updated in time")
                 return
         if self.blocking is not None:
@@ -454,6 +455,7 @@ class FakeURController:
         self.dropped_until: float | None = None
         self.events: deque[Event] = deque(maxlen=2000)
         self.ticks = 0
+        self.last_tick_t = self.prev_tick_t = time.monotonic()
         self.pending_faults = sorted(params.faults, key=lambda f: f.at_s)
         self.stopped = False
 
@@ -492,6 +494,7 @@ class FakeURController:
     # --------------------------------------------------------------- tick
     def tick(self) -> None:
         now = time.monotonic()
+        self.last_tick_t, self.prev_tick_t = now, self.last_tick_t
         while self.pending_faults and now - self.start_t >= self.pending_faults[0].at_s:
             self.inject(self.pending_faults.pop(0))
         if self.spike_until and now >= self.spike_until:
