@@ -24,6 +24,10 @@ from liverfsm.geometry import probe_down_pose, rot_z
 
 MANIFEST_NAME = "manifest.json"
 HV_LABELS: tuple[int, ...] = (1, 2, 3, 4)  # IVC, RHV, MHV, LHV (drivers.sim.phantom.HVLabel)
+# The branching-point model's classes: the hepatic veins themselves, not the IVC. The IVC runs
+# the whole length of the liver, so with it a frame far superior of the confluence (IVC only)
+# would count as "branching point found" in HVSearch.
+BRANCH_LABELS: tuple[int, ...] = (2, 3, 4)  # RHV, MHV, LHV
 PORTAL_LABEL = 5
 
 
@@ -49,10 +53,53 @@ class CollectParams(BaseModel):
     placements: list[Placement] = [Placement()]
     force_range_n: tuple[float, float] = Field((10.0, 30.0), description="contact force drawn per frame")
     hv_labels: tuple[int, ...] = HV_LABELS
-    branch_labels: tuple[int, ...] = HV_LABELS
+    branch_labels: tuple[int, ...] = BRANCH_LABELS
     branch_radius_mm: float = Field(25.0, description="branching-point mask: HV pixels this close to the confluence")
     keep_empty_fraction: float = Field(1.0, ge=0.0, le=1.0, description="share of frames without HV kept")
     rng_seed: int = 0
+
+
+def default_training_params() -> CollectParams:
+    """The dataset the shipped weights were trained on (``liverfsm train`` collects it if missing).
+
+    A coarser grid than the paper's 50 x 50 at 2 mm, over eight phantoms instead of one:
+    neighbouring 2 mm nodes give near-duplicate frames, and what the models must survive is
+    an unseen patient. Seeds 0-6 train, seed 7 validates; ``bench`` and ``hard`` appearance;
+    two placements (the second yawed 3.4 degrees and offset by half a node).
+    """
+    return CollectParams(
+        seeds=list(range(8)),
+        profiles=["bench", "hard"],
+        grid=(14, 14),
+        spacing_mm=(7.0, 7.0),
+        placements=[Placement(), Placement(dx_mm=3.5, dy_mm=3.5, yaw_rad=-0.06)],
+        keep_empty_fraction=0.5,
+    )
+
+
+def default_heldout_params() -> CollectParams:
+    """The held-out evaluation set: unseen phantoms and placements at the ``bench`` profile."""
+    return CollectParams(
+        seeds=[100, 101, 102],
+        profiles=["bench"],
+        grid=(20, 20),
+        spacing_mm=(5.0, 5.0),
+        placements=[Placement(dx_mm=2.5, dy_mm=-2.5, yaw_rad=0.07), Placement(dx_mm=-1.5, dy_mm=3.5, yaw_rad=-0.05)],
+        keep_empty_fraction=1.0,
+        rng_seed=99,
+    )
+
+
+def acquisition_heldout_params() -> CollectParams:
+    """The paper's segmentation test set: Acquire-like sweeps (61 frames, 1 mm apart along x) over the confluence."""
+    return CollectParams(
+        seeds=[100, 101, 102],
+        profiles=["bench"],
+        grid=(61, 1),
+        spacing_mm=(1.0, 1.0),
+        placements=[Placement(dy_mm=0.0), Placement(dx_mm=3.0, dy_mm=8.0, yaw_rad=0.05), Placement(dy_mm=-8.0, yaw_rad=-0.05)],
+        rng_seed=98,
+    )
 
 
 class Shard(BaseModel):
@@ -166,9 +213,6 @@ def collect_dataset(
     One shard per (seed, profile, placement). The force at each node is drawn uniformly from
     ``force_range_n`` (deterministic from ``rng_seed``), so the models see the compression range.
     """
-    from liverfsm.drivers.sim.phantom import make_phantom
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
-
     params = CollectParams(
         seeds=list(seeds),
         profiles=list(profiles or ["bench"]),
@@ -180,6 +224,14 @@ def collect_dataset(
         keep_empty_fraction=keep_empty_fraction,
         rng_seed=rng_seed,
     )
+    return collect(out_dir, params, progress=progress)
+
+
+def collect(out_dir: str | Path, params: CollectParams, progress: bool = True) -> Manifest:
+    """:func:`collect_dataset` from a ready :class:`CollectParams` (the CLI's default dataset)."""
+    from liverfsm.drivers.sim.phantom import make_phantom
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

@@ -154,11 +154,11 @@ class ClassicalParams(BaseModel):
 
     pixel_spacing_mm: float = 0.5
     smooth_mm: float = Field(2.0, description="median filter size that evens out speckle")
-    dark_fraction: float = Field(0.45, description="a pixel is anechoic below this fraction of the tissue level")
+    dark_fraction: float = Field(0.55, description="a pixel is anechoic below this fraction of the tissue level")
     tissue_fraction: float = Field(0.25, description="columns/regions below this fraction of the frame median count as no signal")
     open_mm: float = 1.5
     close_mm: float = 2.0
-    min_area_mm2: float = 12.0
+    min_area_mm2: float = 30.0
     max_area_mm2: float = 2500.0
     min_solidity: float = 0.5
     min_depth_mm: float = 6.0
@@ -207,15 +207,16 @@ class ClassicalSegmenter:
         n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
         px_area = p.pixel_spacing_mm**2
         margin = self._px(p.border_margin_mm)
-        rows, cols = m.shape
+        rows = m.shape[0]
         keep = np.zeros(n, dtype=bool)
         for i in range(1, n):
             x, y, w, h, area = stats[i]
             area_mm2 = area * px_area
             if not (p.min_area_mm2 <= area_mm2 <= p.max_area_mm2):
                 continue
-            # regions touching the sides or the bottom are shadows or the end of the signal
-            if x < margin or y + h > rows - margin or x + w > cols - margin:
+            # regions reaching the bottom are shadows or the end of the signal (vessels cut by
+            # the image's sides are kept: the field of view often cuts the IVC or a trunk)
+            if y + h > rows - margin:
                 continue
             comp = (labels[y : y + h, x : x + w] == i).astype(np.uint8)
             contours, _ = cv2.findContours(comp, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
@@ -237,21 +238,24 @@ def package_weights_exist(name: ModelName) -> bool:
     return (root / f"{name}.pt").is_file() and (root / f"{name}.json").is_file()
 
 
-def make_segmenter(kind: Literal["unet", "classical"], model: ModelName) -> Segmenter:
-    """The segmenter a state asks for; the classical baseline (with a warning) when no weights ship."""
+def make_segmenter(kind: Literal["unet", "classical"], model: ModelName, weights_dir: Path | None = None) -> Segmenter:
+    """The segmenter a state asks for; the classical baseline (with a warning) when no weights exist.
+
+    ``weights_dir`` holds ``<model>.pt`` and ``<model>.json``; by default the package's shipped ones.
+    """
     if kind == "classical":
         return ClassicalSegmenter(largest_only=model == "branch")
     if kind != "unet":
         raise ValueError(f"unknown segmenter kind {kind!r}")
-    try:
-        if package_weights_exist(model):
-            return UNetSegmenter.from_package(model)
-    except ModuleNotFoundError:
-        pass
+    if weights_dir is not None:
+        pt, js = Path(weights_dir) / f"{model}.pt", Path(weights_dir) / f"{model}.json"
+        if pt.is_file() and js.is_file():
+            return UNetSegmenter.from_files(pt, js)
+    elif package_weights_exist(model):
+        return UNetSegmenter.from_package(model)
     warnings.warn(
-        f"no shipped weights for the {model!r} U-Net; falling back to the classical baseline",
+        f"no weights for the {model!r} U-Net in {weights_dir or 'the package'}; falling back to the classical baseline",
         RuntimeWarning,
         stacklevel=2,
     )
     return ClassicalSegmenter(largest_only=model == "branch")
-

@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from liverfsm.vision.dataset import Frames, load_frames, read_manifest
 from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
-from liverfsm.vision.segment import EpochRecord, SegmenterMeta
+from liverfsm.vision.segment import EpochRecord, Segmenter, SegmenterMeta
 from liverfsm.vision.unet import UNet, UNetConfig, count_parameters
 
 ModelName = Literal["full", "branch"]
@@ -48,20 +48,23 @@ class TrainParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     model: ModelName
-    epochs: int = Field(30, ge=1)
+    epochs: int = Field(8, ge=1)
+    samples_per_epoch: int | None = Field(1536, description="frames drawn per epoch (None: each frame once)")
+    min_positive_share: float = Field(0.5, ge=0, le=1, description="at least this share of drawn frames has foreground")
     batch_size: int = 32
-    lr: float = 2e-3
+    lr: float = 4e-3
     weight_decay: float = 1e-5
     input_rows: int = 128
     input_cols: int = 64
-    unet: UNetConfig = UNetConfig()
+    unet: UNetConfig = UNetConfig(base_channels=8)
     val_seeds: list[int] | None = Field(None, description="held-out phantoms for validation; default the last seed")
     patience: int = Field(5, description="epochs without a better validation Dice before stopping")
-    max_minutes: float = Field(14.0, description="wall-clock budget; training stops after the epoch that crosses it")
+    max_minutes: float = Field(16.0, description="wall-clock budget; training stops after the epoch that crosses it")
     seed: int = 0
     threads: int = 2
     dice_loss_weight: float = 1.0
     augment: AugmentParams = AugmentParams()
+    init_weights: Path | None = Field(None, description="start from these weights (e.g. the full-vessel model for the branch model)")
 
 
 class TrainResult(BaseModel):
@@ -73,6 +76,7 @@ class TrainResult(BaseModel):
     epochs_run: int
     seconds: float
     n_params: int
+    step_losses: list[float] = Field(description="training loss of every optimiser step, in order")
 
 
 def augment_sample(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: AugmentParams) -> tuple[np.ndarray, np.ndarray]:
@@ -122,6 +126,21 @@ def loss_fn(logits: torch.Tensor, target: torch.Tensor, dice_weight: float) -> t
     return ce + dice_weight * (1.0 - soft_dice)
 
 
+def sampling_weights(masks: np.ndarray, min_positive_share: float) -> np.ndarray:
+    """Per-frame draw probabilities that give frames with foreground at least ``min_positive_share``.
+
+    The branching-point mask is empty in most grid frames; drawn uniformly, the network would
+    mostly learn to say "nothing here".
+    """
+    pos = masks.reshape(len(masks), -1).any(axis=1)
+    w = np.ones(len(masks), dtype=float)
+    n_pos, n_neg = int(pos.sum()), int((~pos).sum())
+    if n_pos and n_neg and n_pos / len(masks) < min_positive_share:
+        w[pos] = min_positive_share / n_pos
+        w[~pos] = (1.0 - min_positive_share) / n_neg
+    return w / w.sum()
+
+
 def predict_masks(net: UNet, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
     """Boolean masks at the input size for uint8 frames already at the network's size."""
     net.eval()
@@ -168,20 +187,27 @@ def train(
     y_val = frames_val.full if model == "full" else frames_val.branch
 
     net = UNet(p.unet)
+    if p.init_weights is not None:
+        # the branching-point model starts from the full-vessel one: it already knows what a
+        # vessel looks like and only has to learn which of them are near the confluence
+        net.load_state_dict(torch.load(p.init_weights, map_location="cpu", weights_only=True))
     n_params = count_parameters(net)
     opt = torch.optim.AdamW(net.parameters(), lr=p.lr, weight_decay=p.weight_decay)
-    steps_per_epoch = int(np.ceil(len(frames_train.images) / p.batch_size))
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=p.lr, total_steps=max(1, p.epochs * steps_per_epoch), pct_start=0.15)
+    n_draw = p.samples_per_epoch or len(y_train)
+    steps_per_epoch = int(np.ceil(n_draw / p.batch_size))
+    draw_p = sampling_weights(y_train, p.min_positive_share)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=p.lr, total_steps=max(1, p.epochs * steps_per_epoch), pct_start=0.1)
 
     best_dice, best_state, best_metrics, stale = -1.0, None, None, 0
     history: list[EpochRecord] = []
+    step_losses: list[float] = []
     epochs_run = 0
     if progress:
         sys.stderr.write(f"training {model}: {len(y_train)} train frames (seeds {train_seeds}), {len(y_val)} val frames (seeds {val_seeds}), {n_params} params\n")
     for epoch in range(1, p.epochs + 1):
         t_epoch = time.perf_counter()
         net.train()
-        order = rng.permutation(len(y_train))
+        order = rng.choice(len(y_train), size=n_draw, replace=True, p=draw_p) if p.samples_per_epoch else rng.permutation(len(y_train))
         losses = []
         for b in range(steps_per_epoch):
             idx = order[b * p.batch_size : (b + 1) * p.batch_size]
@@ -192,6 +218,7 @@ def train(
             opt.step()
             sched.step()
             losses.append(loss.item())
+            step_losses.append(losses[-1])
             if progress:
                 _progress_bar(epoch, p.epochs, b + 1, steps_per_epoch, float(np.mean(losses[-20:])))
         pred = predict_masks(net, frames_val.images)
@@ -246,4 +273,93 @@ def train(
         history=history,
     )
     js.write_text(meta.model_dump_json(indent=2))
-    return TrainResult(weights=pt, meta=js, val_metrics=best_metrics, epochs_run=epochs_run, seconds=seconds, n_params=n_params)
+    return TrainResult(weights=pt, meta=js, val_metrics=best_metrics, epochs_run=epochs_run, seconds=seconds, n_params=n_params, step_losses=step_losses)
+
+
+class EvalReport(BaseModel):
+    """A segmenter's held-out figures: pooled over all pixels of all frames, and per frame."""
+
+    model_config = ConfigDict(frozen=True)
+
+    model: ModelName
+    segmenter: str
+    largest_component: bool
+    n_frames: int
+    n_frames_with_truth: int
+    pooled: OverlapMetrics
+    mean_precision: float = Field(description="mean over frames with truth pixels")
+    mean_recall: float
+    mean_dice: float
+    portal_fp_fraction: float = Field(description="share of all predicted pixels that lie on portal veins")
+
+
+class _Tally:
+    """Pixel counts summed over frames, plus per-frame metrics of frames with truth."""
+
+    def __init__(self) -> None:
+        self.n_pred = self.n_truth = self.n_inter = self.n_portal = self.n_frames = 0
+        self.per_frame: list[OverlapMetrics] = []
+
+    def add(self, pred: np.ndarray, truth: np.ndarray, portal: np.ndarray) -> None:
+        m = overlap_metrics(pred, truth)
+        self.n_pred += m.n_pred
+        self.n_truth += m.n_truth
+        self.n_inter += m.n_intersection
+        self.n_portal += int(np.logical_and(pred, portal).sum())
+        self.n_frames += 1
+        if m.n_truth > 0:
+            self.per_frame.append(m)
+
+    def report(self, model: ModelName, name: str, lcc: bool) -> "EvalReport":
+        n_pred, n_truth, n_inter = self.n_pred, self.n_truth, self.n_inter
+        pooled = OverlapMetrics(
+            precision=1.0 if n_pred == 0 else n_inter / n_pred,
+            recall=1.0 if n_truth == 0 else n_inter / n_truth,
+            dice=1.0 if n_pred + n_truth == 0 else 2 * n_inter / (n_pred + n_truth),
+            n_pred=n_pred,
+            n_truth=n_truth,
+            n_intersection=n_inter,
+        )
+
+        def mean(field: str) -> float:
+            return float(np.mean([getattr(m, field) for m in self.per_frame])) if self.per_frame else float("nan")
+
+        return EvalReport(
+            model=model,
+            segmenter=name,
+            largest_component=lcc,
+            n_frames=self.n_frames,
+            n_frames_with_truth=len(self.per_frame),
+            pooled=pooled,
+            mean_precision=mean("precision"),
+            mean_recall=mean("recall"),
+            mean_dice=mean("dice"),
+            portal_fp_fraction=0.0 if n_pred == 0 else self.n_portal / n_pred,
+        )
+
+
+def evaluate(segmenter: Segmenter, dataset_dir: str | Path, model: ModelName, name: str, batch_size: int = 32) -> tuple[EvalReport, EvalReport]:
+    """Score ``segmenter`` on every full-resolution frame of a (held-out) dataset.
+
+    Returns the report of the raw masks and of the masks after :func:`largest_component`
+    (what HVSearch uses), from one segmentation pass.
+    """
+    from liverfsm.vision.dataset import HV_LABELS, PORTAL_LABEL
+    from liverfsm.vision.segment import largest_component
+
+    manifest = read_manifest(dataset_dir)
+    raw, lcc = _Tally(), _Tally()
+    for shard in manifest.shards:
+        if shard.n_frames == 0:
+            continue
+        with np.load(Path(dataset_dir) / shard.file) as z:
+            images, labels, branch = z["images"], z["labels"], z["branch"]
+        for s in range(0, len(images), batch_size):
+            pred = segmenter.segment(images[s : s + batch_size])
+            lab = labels[s : s + batch_size]
+            truth = np.isin(lab, HV_LABELS) if model == "full" else branch[s : s + batch_size]
+            portal = lab == PORTAL_LABEL
+            for p_i, t_i, pv_i in zip(pred, truth, portal):
+                raw.add(p_i, t_i, pv_i)
+                lcc.add(largest_component(p_i), t_i, pv_i)
+    return raw.report(model, name, False), lcc.report(model, name, True)

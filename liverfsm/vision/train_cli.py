@@ -12,47 +12,27 @@ import shlex
 import sys
 from pathlib import Path
 
-from liverfsm.vision.dataset import MANIFEST_NAME, Placement, collect_dataset
+from liverfsm.vision.dataset import MANIFEST_NAME, collect, default_training_params
 
 DEFAULT_DATA = Path("data/segmentation")
 DEFAULT_OUT = Path("logs/weights")
-
-
-class DefaultDataset:
-    """The default training dataset: what `liverfsm train` collects when none exists."""
-
-    seeds: list[int] = [0, 1, 2, 3]
-    profiles: list[str] = ["ideal", "bench", "hard"]
-    grid: tuple[int, int] = (50, 50)
-    spacing_mm: tuple[float, float] = (2.0, 2.0)
-
-
-def default_placements() -> list[Placement]:
-    return [Placement(), Placement(dx_mm=1.0, dy_mm=-1.0, yaw_rad=0.06)]
 
 
 def ensure_dataset(data: Path, progress: bool = True) -> None:
     if (data / MANIFEST_NAME).is_file():
         return
     sys.stderr.write(f"no dataset at {data}; collecting the default one\n")
-    collect_dataset(
-        data,
-        seeds=DefaultDataset.seeds,
-        profiles=DefaultDataset.profiles,
-        grid=DefaultDataset.grid,
-        spacing_mm=DefaultDataset.spacing_mm,
-        placements=default_placements(),
-        progress=progress,
-    )
+    collect(data, default_training_params(), progress=progress)
 
 
 def run(args: argparse.Namespace) -> int:
-    from liverfsm.vision.train import train
+    from liverfsm.vision.train import TrainParams, train
 
     data = Path(args.data)
     ensure_dataset(data)
-    command = "liverfsm " + shlex.join(sys.argv[1:]) if sys.argv else ""
-    result = train(args.model, data, epochs=args.epochs, out_dir=args.out, seed=args.seed, command=command)
+    command = args.command_line or "liverfsm " + shlex.join(sys.argv[1:])
+    params = TrainParams(model=args.model, threads=args.threads, init_weights=args.init, max_minutes=args.max_minutes)
+    result = train(args.model, data, epochs=args.epochs, out_dir=args.out, seed=args.seed, params=params, command=command)
     m = result.val_metrics
     print(
         f"{args.model}: validation precision {m.precision:.3f} recall {m.recall:.3f} Dice {m.dice:.3f}; "
@@ -66,9 +46,25 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``train --model full|branch [--epochs N] [--data DIR] [--out DIR] [--seed N]``."""
     p = subparsers.add_parser("train", help="train an HV segmentation U-Net (full-vessel or branching-point)")
     p.add_argument("--model", choices=["full", "branch"], required=True)
-    p.add_argument("--epochs", type=int, default=30, help="at most this many epochs (early stopping may end sooner)")
+    p.add_argument("--epochs", type=int, default=8, help="at most this many epochs (early stopping may end sooner)")
     p.add_argument("--data", default=str(DEFAULT_DATA), help="dataset directory (collected if missing)")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="where <model>.pt and <model>.json go")
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=run)
+    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (the machine is shared)")
+    p.add_argument("--max-minutes", type=float, default=16.0, help="wall-clock budget; stops after the epoch that crosses it")
+    p.add_argument("--init", default=None, help="start from these weights (.pt), e.g. the full model for --model branch")
+    p.set_defaults(func=run, command_line="")
     return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Standalone entry (``python -m liverfsm.vision.train_cli train ...``) until the CLI wires it in."""
+    parser = argparse.ArgumentParser(prog="python -m liverfsm.vision.train_cli")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    args.command_line = "python -m liverfsm.vision.train_cli " + shlex.join(sys.argv[1:] if argv is None else argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

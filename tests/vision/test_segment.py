@@ -19,6 +19,11 @@ from liverfsm.vision.segment import (
     package_weights_exist,
 )
 
+# Floors for the shipped weights on a fresh phantom (seed 321, bench, an Acquire-like sweep).
+# Measured with the shipped weights: full Dice 0.70, branch Dice 0.71 (classical 0.12).
+FULL_DICE_FLOOR = 0.6
+BRANCH_DICE_FLOOR = 0.5
+
 
 def speckle_frame(rng: np.random.Generator, discs: list[tuple[int, int, int]], rows: int = 300, cols: int = 160) -> tuple[np.ndarray, np.ndarray]:
     """Rayleigh speckle with depth attenuation and anechoic discs (row, col, radius px)."""
@@ -86,6 +91,12 @@ def test_make_segmenter_classical_is_a_segmenter() -> None:
     assert isinstance(seg, Segmenter) and isinstance(seg, ClassicalSegmenter)
 
 
+def test_make_segmenter_falls_back_with_a_warning(tmp_path) -> None:  # noqa: ANN001
+    with pytest.warns(RuntimeWarning, match="classical"):
+        seg = make_segmenter("unet", "branch", weights_dir=tmp_path)
+    assert isinstance(seg, ClassicalSegmenter) and seg.largest_only
+
+
 @pytest.mark.skipif(not package_weights_exist("full"), reason="no shipped weights")
 def test_unet_from_package_shapes_and_speed_budget_input() -> None:
     seg = UNetSegmenter.from_package("full")
@@ -99,3 +110,38 @@ def test_unet_from_package_shapes_and_speed_budget_input() -> None:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert isinstance(make_segmenter("unet", "full"), UNetSegmenter)
+
+
+def _fresh_twin_frames(seed: int, n: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """An Acquire-like sweep (1.5 mm steps along x over the confluence) on a phantom no model saw."""
+    from liverfsm.drivers.sim.phantom import make_phantom
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+    from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask, probe_pose_on_surface
+
+    phantom = make_phantom(seed)
+    sim = UltrasoundSim(phantom, ultrasound_params_for("bench"), seed=seed)
+    c = np.asarray(phantom.confluence_mm)
+    rng = np.random.default_rng(seed)
+    images, full, branch, portal = [], [], [], []
+    for dx in (np.arange(n) - n / 2) * 1.5:
+        force = float(rng.uniform(12.0, 28.0))
+        T = probe_pose_on_surface(phantom, c[0] + dx, c[1] + 4.0, 0.03)
+        img, lab = sim.render(T, force, with_labels=True)
+        images.append(img)
+        full.append(np.isin(lab, HV_LABELS))
+        branch.append(branch_mask(lab, sim.pixel_points_phantom_mm(T, force), c, BRANCH_LABELS, 25.0))
+        portal.append(lab == 5)
+    return np.stack(images), np.stack(full), np.stack(branch), np.stack(portal)
+
+
+@pytest.mark.skipif(not (package_weights_exist("full") and package_weights_exist("branch")), reason="no shipped weights")
+def test_shipped_weights_quality_on_unseen_phantom() -> None:
+    images, full, branch, portal = _fresh_twin_frames(seed=321)
+    m_full = overlap_metrics(UNetSegmenter.from_package("full").segment(images), full)
+    m_branch = overlap_metrics(UNetSegmenter.from_package("branch").segment(images), branch)
+    m_classical = overlap_metrics(ClassicalSegmenter().segment(images), full)
+    # floors a little under the held-out figures reported in the weights' README section
+    assert m_full.dice > FULL_DICE_FLOOR, m_full
+    assert m_branch.dice > BRANCH_DICE_FLOOR, m_branch
+    # the network beats the threshold-and-morphology baseline it replaces
+    assert m_full.dice > m_classical.dice
