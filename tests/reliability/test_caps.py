@@ -81,12 +81,13 @@ def test_no_state_param_carrying_a_force_or_speed_escapes_the_caps():
     for name in registry.names():
         for path, info in _numeric_fields(registry.get(name).Params):
             leaf = path.rsplit(".", 1)[-1]
-            cap = FORCE if leaf.endswith("force_n") or leaf == "target_n" else CONTACT_SPEED if "speed_mm_s" in leaf else None
-            if cap is None:
+            # forces at the force cap; speeds at least at the free-space cap (the in-contact ones
+            # are pinned to the contact cap by BOUNDED above)
+            limit = FORCE if leaf.endswith("force_n") or leaf == "target_n" else FREE_SPEED if "speed_mm_s" in leaf else None
+            if limit is None:
                 continue
             bounds = [getattr(m, "le", None) for m in info.metadata] + [getattr(m, "lt", None) for m in info.metadata]  # type: ignore[attr-defined]
             bounds = [b for b in bounds if b is not None]
-            limit = FREE_SPEED if leaf in ("approach_speed_mm_s", "air_speed_mm_s") else cap
             assert bounds and min(bounds) <= limit, f"{name}: {path} has bounds {bounds}, cap {limit}"
             checked += 1
     assert checked >= 10

@@ -133,7 +133,7 @@ def _write_table(cases: list[Case]) -> None:
         s = r.get("summary", {})
         states = " > ".join(f"{x['name']}" for x in s.get("states", []))
         peak = f"{r['peak_n']:.1f}" if r.get("peak_n") is not None else "-"
-        react = f"{1000 * r['reaction_mission_s']:.0f} / {1000 * r['reaction_wall_s']:.0f}" if "reaction_wall_s" in r else "-"
+        react = f"{abs(1000 * r['reaction_mission_s']):.0f} / {1000 * r['reaction_wall_s']:.0f}" if "reaction_wall_s" in r else "-"
         clear = f"{r['clearance_mm']:.0f}" if r.get("clearance_mm") is not None else "-"
         rows.append(f"| {c.name} | {r.get('rc')} | {states} | {(s.get('reason') or '')[:70]} | {clear} | {peak} | {react} | {r.get('wall_s', 0):.0f} |")
     table = "\n".join(rows) + "\n"
