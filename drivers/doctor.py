@@ -16,8 +16,11 @@ from typing import Literal
 
 from pydantic import BaseModel, ValidationError
 
+from liverfsm.cancel import CancelScope
 from liverfsm.drivers.calibration import CalibrationError, load_calibration
 from liverfsm.drivers.hardware import HardwareSettings
+from liverfsm.drivers.sim.backend import SimRig, make_sim_rig
+from liverfsm.drivers.twin_sensors import TwinCameraSettings, TwinProbeSettings, TwinSpec, twin_spec_of
 from liverfsm.drivers.realsense import CameraError, RealSenseCamera
 from liverfsm.drivers.ur5e import DASHBOARD_PORT, RobotConnectionError, probe_controller
 from liverfsm.drivers.video_probe import ProbeError, VideoProbe
@@ -159,12 +162,45 @@ def check_calibration(settings: HardwareSettings) -> list[DoctorLine]:
     ]
 
 
+def check_twin(device: str, settings: TwinCameraSettings | TwinProbeSettings, spec: TwinSpec, twin: SimRig | Exception) -> list[DoctorLine]:
+    """A device the twin stands in for: its world builds, and it renders at the twin's start pose."""
+    name = f"twin (seed {spec.seed}, {spec.profile})"
+    if isinstance(twin, Exception):
+        return [
+            DoctorLine(device=device, check="reachable", ok=False, detail=f"{name}: cannot build the world: {twin}"),
+            DoctorLine(device=device, check="streaming", ok=False, detail="skipped (not reachable)"),
+        ]
+    where = f"rendered at the robot's pose from the world of `liverfsm sim-ur --seed {spec.seed} --profile {spec.profile}`"
+    lines = [DoctorLine(device=device, check="reachable", ok=True, detail=f"{name}: {where}")]
+    if isinstance(settings, TwinCameraSettings):
+        f = twin.camera.capture()
+        valid = float((f.depth_mm > 0).mean())
+        detail = f"{f.intrinsics.width}x{f.intrinsics.height} colour, aligned depth {100 * valid:.0f} % valid at the start pose"
+    else:
+        u = twin.probe.frame()
+        h, w = u.image.shape
+        detail = f"{w}x{h} B-mode frames at {settings.frame_rate_hz:g} fps, {u.spacing_mm[0]:g} mm pixels (blank until the probe touches)"
+    lines.append(DoctorLine(device=device, check="streaming", ok=True, detail=detail))
+    return lines
+
+
 def run_doctor(settings: HardwareSettings) -> list[DoctorLine]:
     """Every check, robot first; each device's failures stay on its own lines."""
     calibrated = {line.device: line for line in check_calibration(settings)}
+    spec = twin_spec_of(settings.camera, settings.probe)
+    twin: SimRig | Exception | None = None
+    if spec is not None:
+        try:
+            twin = make_sim_rig(spec.sim_settings(), CancelScope(), None)
+        except Exception as e:  # a line, not a traceback
+            twin = e
     lines: list[DoctorLine] = []
     for device, check in (("robot", check_robot), ("camera", check_camera), ("probe", check_probe)):
-        lines.extend(check(settings))
+        device_settings = getattr(settings, device)
+        if isinstance(device_settings, (TwinCameraSettings, TwinProbeSettings)) and spec is not None and twin is not None:
+            lines.extend(check_twin(device, device_settings, spec, twin))
+        else:
+            lines.extend(check(settings))
         lines.append(calibrated[device])
     return lines
 

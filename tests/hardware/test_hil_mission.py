@@ -26,6 +26,8 @@ from liverfsm.drivers.calibration import save_calibration
 from liverfsm.drivers.sim.phantom import make_phantom, write_phantom
 from liverfsm.vision.segment import package_weights_exist
 
+from .conftest import next_loopback
+
 REPO = Path(__file__).resolve().parents[2]
 MISSION = REPO / "missions" / "liver_followup_ur5e.yaml"
 SIM_MISSION = REPO / "missions" / "liver_followup.yaml"
@@ -157,3 +159,43 @@ def test_the_liver_mission_runs_to_success_on_the_fake_ur5e_with_the_twins_senso
         assert t["error_mm"] == pytest.approx(np.linalg.norm(np.subtract(t["estimate_mm"], t["truth_mm"])))
         assert t["error_mm"] < 5.0
         assert (out / "images" / f"target_{t['index']:03d}" / "poses.json").exists()
+
+
+def doctor(*sets: str) -> subprocess.CompletedProcess:
+    args = [arg for s in sets for arg in ("--set", s)]
+    return subprocess.run(
+        [sys.executable, "-m", "liverfsm", "doctor", str(MISSION), *args], cwd=REPO, capture_output=True, text=True, timeout=120
+    )
+
+
+def lines_of(proc: subprocess.CompletedProcess) -> dict[tuple[str, str], str]:
+    """(device, check) -> 'ok ...' / 'FAIL ...' from the doctor's fixed-width lines."""
+    out = {}
+    for line in proc.stdout.splitlines():
+        device, check, rest = line[:12].strip(), line[12:23].strip(), line[23:].strip()
+        out[(device, check)] = rest
+    return out
+
+
+def test_doctor_on_the_bench_mission_with_nothing_connected(tmp_path: Path) -> None:
+    proc = doctor(f"drivers.robot.host={next_loopback()}")
+    lines = lines_of(proc)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert len(lines) == 9 and all(v.startswith("FAIL") for v in lines.values()), proc.stdout
+    assert "Connection refused" in lines[("robot", "reachable")]
+    assert "serial 000000000000" in lines[("camera", "reachable")]
+    assert "calibration file not found" in lines[("probe", "calibrated")]
+
+
+@pytest.mark.slow
+def test_doctor_on_the_hil_setup_passes_every_check(tmp_path: Path, fake_factory) -> None:
+    fake = fake_factory("--seed", str(SEED), "--profile", PROFILE)
+    calibration = save_calibration(Calibration(us_spacing_mm=(0.5, 0.5)), tmp_path / "calibration.yaml")
+    twin = f"{{twin: {{seed: {SEED}, profile: {PROFILE}}}}}"
+    proc = doctor(f"drivers.robot.host={fake.host}", f"drivers.camera={twin}", f"drivers.probe={twin}", f"drivers.calibration_file={calibration}")
+    lines = lines_of(proc)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert len(lines) == 9 and all(v.startswith("ok") for v in lines.values()), proc.stdout
+    assert "Safetystatus: NORMAL" in lines[("robot", "reachable")]
+    assert f"sim-ur --seed {SEED} --profile {PROFILE}" in lines[("camera", "reachable")]
+    assert "160x300 B-mode" in lines[("probe", "streaming")]
