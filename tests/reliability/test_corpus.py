@@ -40,6 +40,7 @@ def test_corpus_entry(entry: Entry, tmp_path: Path, capsys: pytest.CaptureFixtur
 SUBPROCESS_SAMPLE = ["syntax_unclosed_flow", "duplicate_state", "cap_force_limit", "set_over_cap", "fault_unknown_kind", "self_alias"]
 
 
+@pytest.mark.slow
 def test_corpus_sample_in_a_real_process(tmp_path: Path):
     """A sample through ``python -m liverfsm``: the process's own exit status and stderr."""
     by_name = {e.path.stem: e for e in ENTRIES}
