@@ -20,9 +20,9 @@ from liverfsm.vision.segment import (
 )
 
 # Floors for the shipped weights on a fresh phantom (seed 321, bench, an Acquire-like sweep).
-# Measured with the shipped weights: full Dice 0.70, branch Dice 0.71 (classical 0.12).
+# Measured with the shipped weights: full Dice 0.70, branch Dice 0.81 (classical full 0.12).
 FULL_DICE_FLOOR = 0.6
-BRANCH_DICE_FLOOR = 0.5
+BRANCH_DICE_FLOOR = 0.6
 
 
 def speckle_frame(rng: np.random.Generator, discs: list[tuple[int, int, int]], rows: int = 300, cols: int = 160) -> tuple[np.ndarray, np.ndarray]:

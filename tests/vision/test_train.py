@@ -38,6 +38,7 @@ def test_collect_dataset_manifest(tiny_dataset: Path) -> None:
     assert frames.images.shape == (48, 128, 64) and frames.full.any() and frames.portal.dtype == bool
 
 
+@pytest.mark.slow
 def test_one_epoch_loss_falls_and_weights_load(tiny_dataset: Path, tmp_path: Path) -> None:
     params = TrainParams(model="full", batch_size=6, lr=3e-3, samples_per_epoch=None, unet=UNetConfig(base_channels=8), threads=2)
     result = train("full", tiny_dataset, epochs=1, out_dir=tmp_path, seed=0, params=params, command="test", progress=False)
