@@ -84,7 +84,9 @@ class EvalResults(BaseModel):
     targets: dict[str, SuccessSummary]
     durations: Durations
     trials: list[TrialResult]
+    planned_trials: int = Field(0, description="trials the configuration asks for (more than len(trials) in a --report-only report)")
     wall_s: float
+    cpu_s: float | None = Field(None, description="CPU seconds of all trials run (None if a cached trial lacks it)")
 
 
 def spread(values: list[float | None]) -> Spread:
@@ -201,7 +203,7 @@ def _durations(trials: list[TrialResult], methods: list[str]) -> Durations:
     )
 
 
-def aggregate(config: dict[str, Any], trials: list[TrialResult], wall_s: float) -> EvalResults:
+def aggregate(config: dict[str, Any], trials: list[TrialResult], wall_s: float, planned: int = 0) -> EvalResults:
     methods = list(config.get("methods") or [])
     if not methods and trials:
         methods = trials[0].spec.methods
@@ -223,5 +225,7 @@ def aggregate(config: dict[str, Any], trials: list[TrialResult], wall_s: float) 
         targets={m: _success(m, target_trials) for m in methods} if target_trials else {},
         durations=_durations(trials, methods),
         trials=trials,
+        planned_trials=planned or len(trials),
         wall_s=wall_s,
+        cpu_s=sum(t.cpu_s for t in trials) if trials and all(t.cpu_s is not None for t in trials) else None,  # type: ignore[misc]
     )

@@ -37,6 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[], help="extra mission override for every run; repeatable")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--fresh", action="store_true", help="ignore cached trials in --out")
+    p.add_argument("--report-only", action="store_true", help="write the report from the trials cached in --out, run nothing")
     p.add_argument("--doc", default=None, help="also write the report (no plots) to this file, e.g. docs/evaluation.md")
     p.set_defaults(func=cmd_eval)
 
@@ -70,6 +71,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         overrides=list(args.set),
         plots=not args.no_plots,
         fresh=args.fresh,
+        report_only=args.report_only,
         doc=Path(args.doc) if args.doc else None,
         command=_command(args) if args.doc else None,
     )

@@ -14,6 +14,7 @@ from liverfsm.eval import paper
 from liverfsm.eval.aggregate import EvalResults, Spread
 from liverfsm.eval.methods import METHODS
 from liverfsm.eval.success import HEADLINE_EPS_MM
+from liverfsm.eval.trial import IMAGE_MOTION, TIMEOUTS
 
 REGISTRATION_LABEL = {"best": "best (default, no_slice_match)", "paper": "paper", "surface": "surface"}
 
@@ -139,8 +140,11 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         f"{cfg.get('targets')} targets per trial on the paper's 10 x 10 grid (100 mm left-right x 20 mm inferior-superior, one depth). "
         f"Segmenters: {', '.join(f'{k}: {v}' for k, v in results.segmenter.items())}. "
         f"Versions: {', '.join(f'{k} {v}' for k, v in results.versions.items())}. Wall time {results.wall_s:.0f} s "
-        f"({cfg.get('workers')} workers; cached trials count as 0).",
+        f"({cfg.get('workers')} workers; cached trials count as 0)"
+        + (f"; CPU time of the trials {results.cpu_s:.0f} s" if results.cpu_s is not None else "") + ".",
         "",
+        *([f"**Unfinished evaluation: {len(results.trials)} of {results.planned_trials} planned trials are in this report.**", ""]
+          if len(results.trials) < results.planned_trials else []),
         f"The paper's figures are **{paper.LABEL}**; ours are measured on the simulator. "
         "Success at scan range eps: some image plane within 0.5 mm of the target's true plane, target in view. "
         "Each target is imaged once at r_x and the true distance d of that plane from the target is read from the probe's "
@@ -175,6 +179,24 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         "## The `paper` method against the paper",
         "",
         *_calibration_note(results),
+        "",
+    ]
+    lines += [
+        "## How the trials run (what differs from a plain `liverfsm run`)",
+        "",
+        "- One trial = one seed: the phantom, its placement on the table, the tool-calibration errors and the noise "
+        "(`drivers.seed = --seed + trial`). The grid targets go in as `inputs.targets={file: targets.csv}`.",
+        "- Contact..Acquire runs once per trial and every method resumes from its checkpoint "
+        "(`Engine(resume_from=, resume_at=)`); Register runs once per variant (`best` serves `default` and `no_slice_match`).",
+        "- Acquire runs as `liverfsm.eval.labelled_acquire:LabelledAcquire` (the same state, also keeping the sim's truth "
+        "masks of its frames) when the segmentation experiment is on.",
+        f"- Overrides on every run: `{' '.join(TIMEOUTS)}` (the mission's limits are sized for its 6 default targets, and "
+        f"count wall time too, which a loaded machine must not change) and `{' '.join(IMAGE_MOTION)}` (Image's 20 mm lift "
+        "between grid columns runs into the body's crown and trips the 35 N limit).",
+        "- `paper`: Register `method=paper, min_quality=0` (the authors had no quality gate); SliceMatch `mode=single, "
+        "reference=axial, score=omia, max_shift_mm=null`. `no_slice_match` and `surface`: SliceMatch with one waypoint "
+        "at g_hat (r = g_hat). `surface`: `states.Register.plugin=surface_register`.",
+        "- Image runs with `eps_mm=0` (one frame per target at r_x); every eps is derived from that frame's true plane distance.",
         "",
     ]
     if plots:

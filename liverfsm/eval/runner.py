@@ -48,6 +48,7 @@ class EvalConfig(BaseModel):
     overrides: list[str] = Field(default_factory=list)
     plots: bool = True
     fresh: bool = False
+    report_only: bool = Field(False, description="aggregate the cached trials only (an unfinished evaluation's report)")
     doc: Path | None = Field(None, description="also write the report (without plots) here, e.g. docs/evaluation.md")
     command: str | None = Field(None, description="the command line, quoted in the --doc report")
 
@@ -169,6 +170,8 @@ def run_trials(config: EvalConfig) -> list[TrialResult]:
             results[spec.seed] = hit
         else:
             todo.append(spec)
+    if config.report_only:
+        return [results[s.seed] for s in sorted(specs, key=lambda s: s.seed) if s.seed in results]
     progress = _Progress(len(specs), len(results))
     if todo and config.workers == 1:
         for spec in todo:
@@ -192,7 +195,7 @@ def run_evaluation(config: EvalConfig) -> EvalResults:
     t0 = time.monotonic()
     config.out.mkdir(parents=True, exist_ok=True)
     trials = run_trials(config)
-    results = aggregate(config.model_dump(mode="json"), trials, wall_s=time.monotonic() - t0)
+    results = aggregate(config.model_dump(mode="json"), trials, wall_s=time.monotonic() - t0, planned=len(config.specs()))
     (config.out / "results.json").write_text(results.model_dump_json(indent=1))
     plots = write_plots(results, config.out) if config.plots else []
     write_report(results, config.out / "report.md", plots)

@@ -135,6 +135,7 @@ class TrialResult(BaseModel):
     targets: dict[str, TargetScores] = Field(default_factory=dict)
     runs: list[RunRecord] = Field(default_factory=list)
     wall_s: float = 0.0
+    cpu_s: float | None = Field(None, description="CPU seconds of the trial's process, all threads (wall time depends on the load)")
 
 
 def grid_targets_ct_mm(seed: int, n_targets: int) -> np.ndarray:
@@ -180,7 +181,7 @@ def _completed(summary: dict[str, Any], state: str) -> bool:
 
 def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
     """Run every piece of one trial under ``folder`` and score it."""
-    t0 = time.monotonic()
+    t0, c0 = time.monotonic(), time.process_time()
     folder.mkdir(parents=True, exist_ok=True)
     targets_csv = folder / "targets.csv"
     grid = grid_targets_ct_mm(spec.seed, spec.n_targets)
@@ -203,7 +204,7 @@ def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
     if not out.prefix_ok:
         out.registration = {v: RegistrationScores(variant=v, ok=False) for v in registrations_for(spec.methods)} if spec.registration or spec.targets else {}
         out.targets = {m: _missed(m, len(grid)) for m in spec.methods} if spec.targets else {}
-        out.wall_s = time.monotonic() - t0
+        out.wall_s, out.cpu_s = time.monotonic() - t0, time.process_time() - c0
         return out
     values = load_values(prefix_dir / CHECKPOINT_DIR)
     out.acquired_frames = int(values.get("acquired_slices", 0))
@@ -241,7 +242,7 @@ def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
             )
             out.runs.append(_record(f"tgt_{name}", result, summary))
             out.targets[name] = _target_scores(name, tgt_dir, summary, result.outcome == "success", len(grid))
-    out.wall_s = time.monotonic() - t0
+    out.wall_s, out.cpu_s = time.monotonic() - t0, time.process_time() - c0
     return out
 
 
@@ -273,12 +274,12 @@ def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool
     if not ok or not summary.get("targets"):
         return _missed(method, n)
     scores = []
+    spacing = _spacing(summary)
     for t in summary["targets"]:
         folder = run_dir / "images" / f"target_{t['index']:03d}"
         poses = json.loads((folder / "poses.json").read_text())
         centre = min(poses, key=lambda e: abs(e["offset_mm"]))
         shape = cv2.imread(str(folder / centre["png"]), cv2.IMREAD_UNCHANGED).shape[:2]
-        spacing = _spacing(run_dir)
         _, inside = plane_distance_mm(np.asarray(centre["T_base_from_probe"]), np.asarray(t["truth_mm"]), shape, spacing)
         scores.append(
             TargetScore(
@@ -299,12 +300,11 @@ def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool
     )
 
 
-def _spacing(run_dir: Path) -> tuple[float, float]:
-    """The probe's pixel spacing, from the run's checkpointed frames' calibration (sim: the profile's)."""
+def _spacing(summary: dict[str, Any]) -> tuple[float, float]:
+    """The probe's pixel spacing (the sim profile's ultrasound settings)."""
     from liverfsm.drivers.sim.ultrasound import ultrasound_params_for
 
-    profile = json.loads((run_dir / "summary.json").read_text()).get("profile") or "bench"
-    return tuple(float(s) for s in ultrasound_params_for(profile).spacing_mm)  # type: ignore[return-value]
+    return tuple(float(v) for v in ultrasound_params_for(summary.get("profile") or "bench").spacing_mm)  # type: ignore[return-value]
 
 
 def finite(values: list[float | None]) -> list[float]:

@@ -24,7 +24,7 @@ SEED = 1
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[EvalConfig, Path]:
     out = tmp_path_factory.mktemp("eval") / "out"
     config = EvalConfig(
-        experiments=["targets"], trials=1, targets=4, seed=SEED, profile="ideal",
+        experiments=["segmentation", "targets"], trials=1, targets=4, seed=SEED, profile="ideal",
         methods=["default", "no_slice_match"], workers=1, out=out, plots=True,
     )
     run_evaluation(config)
@@ -50,6 +50,11 @@ def test_results_structure_and_a_known_good_case(tiny: tuple[EvalConfig, Path]) 
     assert doc["targets"]["no_slice_match"]["headline"]["5"]["mean"] >= 75.0
     assert doc["targets"]["default"]["headline"]["9"]["mean"] >= 75.0
     assert doc["registration"]["best"]["tre_median_mm"] < 4.0
+    # segmentation: the truth masks were taken at the acquired frames' poses, so a working model scores well
+    seg = {s["model"]: s for s in doc["segmentation"]}
+    assert set(seg) == {"full", "branch"}
+    assert seg["full"]["frames"] == trial["acquired_frames"] >= 32
+    assert seg["full"]["dice"]["mean"] > 0.4
     report = (out / "report.md").read_text()
     assert "measured on a physical phantom" in report and "| no_slice_match |" in report
     assert (out / "success_vs_eps.png").stat().st_size > 5000
