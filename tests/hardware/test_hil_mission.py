@@ -42,7 +42,7 @@ HARD_TIMEOUT_S = 660.0  # the whole test, phantom and fake controller included
 # epsilon_0 of 520 px: a different force at the frames is enough to miss it). A nested model is set
 # whole (--set creates no mapping the file leaves out but a state's params).
 _PRESS = "{descend_speed_mm_s: 10, speed_mm_s: 2}"
-_ON_BODY = f"{{air_speed_mm_s: 100, press: {_PRESS}}}"
+_ON_BODY = f"{{air_speed_mm_s: 50, press: {_PRESS}}}"  # a lift starts in contact: the 50 mm/s cap
 FAST: list[str] = [
     "states.Contact.params.approach_speed_mm_s=100",
     "states.Contact.params.approach_accel_mm_s2=500",
@@ -53,9 +53,11 @@ FAST: list[str] = [
     "states.Image.params.eps_mm=2",
     "states.Lift.params.speed_mm_s=40",
     "states.SafeRetract.params.speed_mm_s=40",
-    # the controller stops the program when not kicked for 1/hz s; at 10 Hz it did so mid-move on two cores
-    # under a load average of 12 (other runs), so this test gives a busy CI machine 0.5 s
-    "drivers.robot.controller_watchdog_hz=2",
+    # off: on two cores at a load average of 7-13 the controller-side RTDE watchdog (10 Hz, and even 2 Hz)
+    # stopped the program mid-move now and then with the client's monitor thread cycling every <= 10 ms;
+    # not yet explained (the fake's rtde_watchdog event now logs the register's age and its own tick gap).
+    # The link-loss behaviour it guards is tested in test_ur5e.py.
+    "drivers.robot.controller_watchdog_hz=null",
 ]
 N_TARGETS = 2  # of the phantom's default targets
 
