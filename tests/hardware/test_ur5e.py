@@ -39,6 +39,9 @@ class ForceRecorder(Monitor):
 
 
 def connect(fake: FakeUR, scope: CancelScope, monitors: list[Monitor], **settings: Any) -> UR5eRobot:
+    # a loaded 2-core test machine can starve the client's kicks for more than the 100 ms of the
+    # production default (10 Hz): give the controller-side watchdog 0.5 s here
+    settings.setdefault("controller_watchdog_hz", 2.0)
     robot = UR5eRobot(UR5eSettings(host=fake.host, **settings), scope, Watchdogs(monitors, scope))
     robot.connect()
     return robot
@@ -68,7 +71,7 @@ def fresh(bench: tuple[FakeUR, UR5eRobot, CancelScope]) -> tuple[FakeUR, UR5eRob
     fake, robot, scope = bench
     scope.enter(CancelToken())
     robot.watchdogs.monitors = []
-    robot.move_linear(probe_down_pose(np.array(START)), 100.0, 1000.0)
+    robot.move_linear(probe_down_pose(np.array(START)), 40.0, 1000.0)  # may start in contact: under the 50 mm/s cap
     robot.zero_force_sensor()
     return fake, robot, scope
 
@@ -202,7 +205,7 @@ def test_protective_stop_is_reported_and_unlocked(fake_factory) -> None:
 def test_dropped_connection_ends_in_a_clean_error_and_the_controller_stops(fake_factory) -> None:
     fake = fake_factory("--profile", "ideal", "--surface", "plane", "--start-mm", *map(str, START))
     scope = CancelScope()
-    robot = connect(fake, scope, [])
+    robot = connect(fake, scope, [], controller_watchdog_hz=10.0)  # this test is about that watchdog
     try:
         threading.Timer(0.3, lambda: fake.request(op="fault", kind="drop")).start()
         t0 = time.monotonic()
