@@ -151,8 +151,12 @@ def mask_centre_col(mask: np.ndarray) -> float | None:
 
 
 def true_probe_pose(rig: Rig) -> np.ndarray | None:
-    """The sim's truth of where the probe really is (None on hardware); for reporting only."""
-    arm: Any = getattr(rig.robot, "arm", None)
+    """The twin's truth of where the probe really is (None on real hardware); for reporting only.
+
+    The twin's probe renders from a truth source (the sim arm, or on a hardware-in-the-loop run
+    the twin's view of the real arm), so it is asked, not the robot.
+    """
+    arm: Any = getattr(rig.probe, "arm", None)
     if rig.truth is None or arm is None:
         return None
     return np.asarray(arm.true_probe_pose(), dtype=float)
