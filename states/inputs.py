@@ -148,7 +148,9 @@ class TargetsSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     points: list[tuple[float, float, float]] | None = Field(None, description="CT LPS points (mm), inline")
-    file: str | None = Field(None, description="CSV (x,y,z per row, optional header), YAML/JSON list, or Slicer .mrk.json")
+    file: str | None = Field(
+        None, description="CSV (x,y,z per row, optional header), YAML/JSON list, the phantom's targets.json, or Slicer .mrk.json"
+    )
     backend: bool = Field(False, description="the backend's (the sim phantom's default targets)")
 
     @model_validator(mode="after")
@@ -189,10 +191,12 @@ def read_targets(path: Path) -> np.ndarray:
                 if len(rows[-1]) != 3:
                     raise ValueError(f"{path}: row {row!r} needs three numbers x,y,z")
         out = np.asarray(rows, dtype=float).reshape(-1, 3)
-    else:
+    else:  # a YAML/JSON list, or the phantom's targets.json ({"targets_ct_mm": [...]})
         from liverfsm.yamlsource import load_yaml
 
         data = load_yaml(path.read_text())
+        if isinstance(data, dict) and "targets_ct_mm" in data:
+            data = data["targets_ct_mm"]
         out = np.asarray(data, dtype=float).reshape(-1, 3)
     if out.shape[0] == 0:
         raise ValueError(f"{path}: no targets in the file")
