@@ -17,6 +17,15 @@ from liverfsm.mission import load_mission
 REPO = Path(__file__).resolve().parents[2]
 TOY = "tests.engine.toy"
 
+# the toy safe state and the two terminals most test missions end with
+SAFE = f"""\
+  Safe:
+    plugin: "{TOY}:Retract"
+    on: {{done: Failed}}
+  Done: {{terminal: success}}
+  Failed: {{terminal: failure}}
+"""
+
 HEADER = f"""\
 mission: {{name: toy, version: 1}}
 drivers: {{backend: "{TOY}:ToyBackend", clock: virtual}}

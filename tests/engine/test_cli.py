@@ -16,15 +16,8 @@ from textwrap import dedent
 import pytest
 import yaml
 
-from .helpers import REPO, TOY, cli, read_events, read_summary, rrd_verify, write_mission
+from .helpers import SAFE, REPO, TOY, cli, read_events, read_summary, rrd_verify, write_mission
 
-SAFE = f"""\
-  Safe:
-    plugin: "{TOY}:Retract"
-    on: {{done: Failed}}
-  Done: {{terminal: success}}
-  Failed: {{terminal: failure}}
-"""
 
 BUSY = dedent(f"""\
     initial: A

@@ -10,15 +10,8 @@ import pytest
 
 from liverfsm.context import load_values
 
-from .helpers import TOY, read_events, read_summary, rrd_verify, run_in_process, write_mission
+from .helpers import SAFE, TOY, read_events, read_summary, rrd_verify, run_in_process, write_mission
 
-SAFE = f"""\
-  Safe:
-    plugin: "{TOY}:Retract"
-    on: {{done: Failed}}
-  Done: {{terminal: success}}
-  Failed: {{terminal: failure}}
-"""
 
 
 def kinds(events: list[dict], kind: str) -> list[dict]:
