@@ -18,6 +18,9 @@ class Clock(Protocol):
     def sleep(self, seconds: float) -> None:
         """Let ``seconds`` of mission time pass."""
 
+    def account(self, seconds: float) -> None:
+        """Count ``seconds`` of computation the clock did not see (a virtual clock adds them)."""
+
 
 class WallClock:
     """Monotonic wall time, for hardware."""
@@ -31,6 +34,9 @@ class WallClock:
     def sleep(self, seconds: float) -> None:
         if seconds > 0:
             time.sleep(seconds)
+
+    def account(self, seconds: float) -> None:
+        """Wall time already passed while the work ran: nothing to add."""
 
 
 class VirtualClock:
@@ -51,5 +57,10 @@ class VirtualClock:
             self._t += seconds
 
     def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self.advance(seconds)
+
+    def account(self, seconds: float) -> None:
+        """Computation (a registration) takes the patient's time too: advance by it."""
         if seconds > 0:
             self.advance(seconds)

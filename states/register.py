@@ -57,6 +57,7 @@ class Register(State):
         result: RegistrationResult = register(
             ctx.get("h_us"), hv, settings, R_base_from_ct_prior=np.asarray(p.R_base_from_ct), check=ctx.check
         )
+        ctx.clock.account(result.wall_time_s)  # the patient waits for the computation too
         ctx.check()
         ctx.set("registration", result)
         ctx.log(
