@@ -69,7 +69,10 @@ class Durations(BaseModel):
 
     states_s: dict[str, float]
     per_method_s: dict[str, dict[str, float]]
+    states_wall_s: dict[str, float] = Field(default_factory=dict, description="wall seconds per state (median), same keys")
+    per_method_wall_s: dict[str, dict[str, float]] = Field(default_factory=dict)
     trial_wall_s: Spread
+    trials_wall_sum_s: float = 0.0
 
 
 class EvalResults(BaseModel):
@@ -187,19 +190,30 @@ def _segmentation(trials: list[TrialResult]) -> list[SegmentationSummary]:
 def _durations(trials: list[TrialResult], methods: list[str]) -> Durations:
     states: dict[str, list[float]] = {}
     per_method: dict[str, dict[str, list[float]]] = {}
+    states_wall: dict[str, list[float]] = {}
+    per_method_wall: dict[str, dict[str, list[float]]] = {}
     for t in trials:
         for run in t.runs:
             for s in run.states:
-                if s.duration_s is None or s.name == "Hold":
+                if s.duration_s is None or s.name in ("Hold", "SafeRetract"):
                     continue
-                if run.name == "prefix" or run.name == "reg_best":
+                if run.name == "prefix":
                     states.setdefault(s.name, []).append(s.duration_s)
+                    states_wall.setdefault(s.name, []).append(s.wall_s or 0.0)
                 if run.name.startswith("reg_") or run.name.startswith("tgt_"):
                     per_method.setdefault(run.name, {}).setdefault(s.name, []).append(s.duration_s)
+                    per_method_wall.setdefault(run.name, {}).setdefault(s.name, []).append(s.wall_s or 0.0)
+
+    def med(d: dict[str, list[float]]) -> dict[str, float]:
+        return {k: float(np.median(v)) for k, v in d.items()}
+
     return Durations(
-        states_s={k: float(np.median(v)) for k, v in states.items()},
-        per_method_s={run: {k: float(np.median(v)) for k, v in d.items()} for run, d in per_method.items()},
+        states_s=med(states),
+        per_method_s={run: med(d) for run, d in per_method.items()},
+        states_wall_s=med(states_wall),
+        per_method_wall_s={run: med(d) for run, d in per_method_wall.items()},
         trial_wall_s=spread([t.wall_s for t in trials]),
+        trials_wall_sum_s=float(sum(t.wall_s for t in trials)),
     )
 
 

@@ -102,12 +102,17 @@ def _segmentation_table(results: EvalResults) -> list[str]:
 
 def _duration_table(results: EvalResults) -> list[str]:
     d = results.durations
-    out = ["| state | simulated s (median over trials) |", "|---|---|"]
+    out = [
+        "| state (run) | simulated s, median over trials (what a patient waits) | wall s, median |",
+        "|---|---|---|",
+    ]
     for name, s in d.states_s.items():
-        out.append(f"| {name} | {s:.1f} |")
+        out.append(f"| {name} | {s:.1f} | {d.states_wall_s.get(name, float('nan')):.1f} |")
     for run, states in d.per_method_s.items():
         for name, s in states.items():
-            out.append(f"| {name} ({run}) | {s:.1f} |")
+            out.append(f"| {name} ({run}) | {s:.1f} | {d.per_method_wall_s.get(run, {}).get(name, float('nan')):.1f} |")
+    out += ["", "Register's computation takes no mission time on the sim (the clock advances with motion and frames); "
+            "its cost is the wall column. SliceMatch and Image are for all 100 targets of a trial."]
     return out
 
 
@@ -139,8 +144,8 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         f"Profile `{results.profile}`; segmentation/registration seeds {results.seeds}; target-imaging seeds {results.target_seeds}; "
         f"{cfg.get('targets')} targets per trial on the paper's 10 x 10 grid (100 mm left-right x 20 mm inferior-superior, one depth). "
         f"Segmenters: {', '.join(f'{k}: {v}' for k, v in results.segmenter.items())}. "
-        f"Versions: {', '.join(f'{k} {v}' for k, v in results.versions.items())}. Wall time {results.wall_s:.0f} s "
-        f"({cfg.get('workers')} workers; cached trials count as 0)"
+        f"Versions: {', '.join(f'{k} {v}' for k, v in results.versions.items())}. This command: {results.wall_s:.0f} s wall "
+        f"({cfg.get('workers')} workers; cached trials cost nothing); the trials took {results.durations.trials_wall_sum_s:.0f} s of worker wall time in all"
         + (f"; CPU time of the trials {results.cpu_s:.0f} s" if results.cpu_s is not None else "") + ".",
         "",
         *([f"**Unfinished evaluation: {len(results.trials)} of {results.planned_trials} planned trials are in this report.**", ""]
@@ -179,6 +184,8 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         "## The `paper` method against the paper",
         "",
         *_calibration_note(results),
+        "",
+        "What this means and what would bring the twin's bench closer to the physical one: docs/evaluation-notes.md.",
         "",
     ]
     lines += [
