@@ -51,7 +51,7 @@ class MotionParams(BaseModel):
     hold_force: bool = Field(True, description="hold the contact force while moving (False: position-only, as the authors)")
     force: ForceHold = Field(default_factory=ForceHold, description="the force band held while moving")
     max_slide_mm: float = Field(25.0, gt=0, le=500, description="longer moves lift off, travel in the air and touch down again")
-    lift_mm: float = Field(20.0, gt=0, le=200, description="how far to lift for such a move")
+    lift_mm: float = Field(50.0, gt=0, le=200, description="how far to lift for such a move (clear the body's crown from its flank)")
     air_speed_mm_s: float = Field(30.0, gt=0, le=MAX_FREE_SPEED_MM_S, description="speed in the air")
     press: PressParams = Field(default_factory=PressParams, description="how to touch down again after a lift")
 

@@ -35,6 +35,9 @@ from liverfsm.vision.sweep_match import SweepMatch, sweep_offset
 class SliceMatchParams(StateParams):
     mode: Literal["sweep", "single"] = Field("sweep", description="sweep: fit the whole sweep's offset; single: the paper's best frame")
     max_offset_mm: float = Field(10.0, ge=0, le=40, description="sweep mode: largest registration error along x searched for")
+    min_gain: float = Field(
+        0.02, ge=0, le=1, description="sweep mode: keep g_hat_x unless the best offset scores this much above offset 0 (flat curves carry no information)"
+    )
     search_mm: float = Field(20.0, ge=0, le=80, description="S: length of the sweep centred at g_hat_x")
     n_waypoints: int = Field(21, ge=1, le=201, description="n: waypoints over S (21 over 20 mm: 1 mm steps, as the authors)")
     reference: Literal["plane", "axial"] = Field("plane", description="plane: HV label on the probe's plane; axial: the paper's CT slice")
@@ -52,6 +55,20 @@ class TargetEstimate(BaseModel):
     sweep_x_mm: list[float]
     scores: list[float] = Field(description="single mode: per frame; sweep mode: per offset")
     offsets_mm: list[float] = Field(default_factory=list, description="sweep mode: the candidate offsets scored")
+
+
+def accept_offset(match: SweepMatch, min_gain: float) -> bool:
+    """Trust the sweep's offset only if it clearly beats no offset and is not at the search's edge.
+
+    Far from the hepatic veins the CT planes barely change along x: the score curve is flat
+    and its maximum is noise, often at the edge. Keeping the registration's estimate there is
+    better than moving to a random offset.
+    """
+    scores = np.asarray(match.scores)
+    zero = int(np.argmin(np.abs(np.asarray(match.offsets_mm))))
+    best = int(np.argmax(scores))
+    at_edge = best in (0, len(scores) - 1)
+    return not at_edge and float(scores[best] - scores[zero]) >= min_gain
 
 
 class SliceMatch(State):
@@ -95,7 +112,8 @@ class SliceMatch(State):
                 if key not in matches:
                     matches[key] = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
                 match = matches[key]
-                r_x, scores, offsets = g_hat[0] - match.best_offset_mm, match.scores, match.offsets_mm
+                scores, offsets = match.scores, match.offsets_mm
+                r_x = g_hat[0] - (match.best_offset_mm if accept_offset(match, p.min_gain) else 0.0)
             else:
                 scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
                 r_x, offsets = xs[int(np.argmax(scores))], []
