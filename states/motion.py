@@ -51,7 +51,10 @@ class MotionParams(BaseModel):
     hold_force: bool = Field(True, description="hold the contact force while moving (False: position-only, as the authors)")
     force: ForceHold = Field(default_factory=ForceHold, description="the force band held while moving")
     max_slide_mm: float = Field(25.0, gt=0, le=500, description="longer moves lift off, travel in the air and touch down again")
-    lift_mm: float = Field(50.0, gt=0, le=200, description="how far to lift for such a move (clear the body's crown from its flank)")
+    lift_mm: float = Field(20.0, gt=0, le=200, description="how far at least to lift for such a move")
+    lift_per_mm: float = Field(
+        0.5, ge=0, le=2, description="and this much per mm of travel, so a move from the body's flank clears its crown"
+    )
     air_speed_mm_s: float = Field(30.0, gt=0, le=MAX_FREE_SPEED_MM_S, description="speed in the air")
     press: PressParams = Field(default_factory=PressParams, description="how to touch down again after a lift")
 
@@ -81,7 +84,7 @@ def move_on_body(rig: Rig, x_mm: float, y_mm: float, motion: MotionParams) -> No
         goal = probe_down_pose(np.array([x_mm, y_mm, T[2, 3]]))
         robot.move_linear(goal, motion.speed_mm_s, motion.accel_mm_s2, hold_force=motion.force if motion.hold_force else None)
         return
-    z_air = T[2, 3] + motion.lift_mm
+    z_air = T[2, 3] + max(motion.lift_mm, motion.lift_per_mm * distance)
     robot.move_linear(probe_down_pose(np.array([T[0, 3], T[1, 3], z_air])), motion.air_speed_mm_s, motion.accel_mm_s2)
     robot.move_linear(probe_down_pose(np.array([x_mm, y_mm, z_air])), motion.air_speed_mm_s, motion.accel_mm_s2)
     touch_down(rig, motion.press)
