@@ -1,4 +1,4 @@
-"""Soak: 50 consecutive sim missions in one process (25 without a recording, then 25 with).
+"""Soak: 50 consecutive sim missions in one fresh process (25 without a recording, then 25 with).
 
 Bounds, after 5 warm-up runs that fill import and allocator caches:
 
@@ -18,7 +18,10 @@ The figures are printed (``-s``) and written to ``logs/reliability/soak.md``.
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -44,13 +47,14 @@ def _fds() -> int:
     return len(os.listdir("/proc/self/fd"))
 
 
-@pytest.mark.slow
-def test_fifty_missions_in_one_process_do_not_leak(tmp_path: Path):
+def soak(folder: Path) -> dict[str, list]:
+    """The 50 runs, measured; run in a fresh process (see the test) so earlier tests' memory
+    and threads in the pytest process do not count against the bounds."""
     proc = psutil.Process()
     rss, fds, threads, native, outcomes = [], [], [], [], []
     for i in range(RUNS):
         record = i >= RUNS // 2
-        out = tmp_path / f"run{i:02d}"
+        out = folder / f"run{i:02d}"
         mission = load_mission(MISSION)
         result = Engine(mission, out, options=RunOptions(run_dir=out), record=record).run()
         outcomes.append(result.outcome)
@@ -60,6 +64,16 @@ def test_fifty_missions_in_one_process_do_not_leak(tmp_path: Path):
         fds.append(_fds())
         threads.append(threading.active_count())
         native.append(proc.num_threads())
+    return {"rss": rss, "fds": fds, "threads": threads, "native": native, "outcomes": outcomes}
+
+
+@pytest.mark.slow
+def test_fifty_missions_in_one_process_do_not_leak(tmp_path: Path):
+    code = f"import json, sys; from pathlib import Path; from tests.reliability.test_soak import soak; print(json.dumps(soak(Path({str(tmp_path)!r}))))"
+    done = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    m = json.loads(done.stdout.strip().splitlines()[-1])
+    rss, fds, threads, native, outcomes = m["rss"], m["fds"], m["threads"], m["native"], m["outcomes"]
     assert outcomes == ["success"] * RUNS
     # compare like with like: the recording runs against the first recording runs
     half = RUNS // 2
