@@ -11,7 +11,7 @@ hard-coded axis flip.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import Field
@@ -64,7 +64,7 @@ class Register(State):
             f"registration ({result.method}): Dice {result.before.dice:.2f} -> {result.after.dice:.2f}, "
             f"quality {result.quality:.2f}, {result.wall_time_s:.1f} s"
         )
-        self._report(ctx, result)
+        report_registration(ctx, result, result.method)
         targets = np.asarray(ctx.get("targets"), dtype=float) if "targets" in ctx else None
         rec.registration(result, hv, np.asarray(p.R_base_from_ct), targets, getattr(ctx.resources, "truth", None))
         if result.quality < p.min_quality:
@@ -73,22 +73,32 @@ class Register(State):
         ctx.set("T_base_from_ct", result.T())
         return "done"
 
-    @staticmethod
-    def _report(ctx: Context, result: RegistrationResult) -> None:
-        """summary.json's ``registration``: the paper's before/after overlap, and on the sim the TRE."""
-        section = {
-            "method": result.method,
-            "attempt": ctx.attempt,
-            "before": result.before.model_dump(),
-            "after": result.after.model_dump(),
-            "quality": result.quality,
-            "wall_time_s": result.wall_time_s,
-            "start_yaw_deg": result.start_yaw_deg,
+
+def report_registration(ctx: Context, result: Any, method: str, **extra: float) -> None:
+    """summary.json's ``registration``: the paper's before/after overlap, and on the sim the TRE.
+
+    ``result`` is any registration result with ``before``, ``after``, ``quality``,
+    ``wall_time_s``, ``start_yaw_deg`` and ``T()`` (the vessel and the surface registrations).
+    """
+    section: dict[str, Any] = {
+        "method": method,
+        "attempt": ctx.attempt,
+        "before": result.before.model_dump(),
+        "after": result.after.model_dump(),
+        "quality": result.quality,
+        "wall_time_s": result.wall_time_s,
+        "start_yaw_deg": result.start_yaw_deg,
+        **extra,
+    }
+    truth = getattr(ctx.resources, "truth", None)
+    if truth is not None and "targets" in ctx:
+        targets = np.asarray(ctx.get("targets"), dtype=float)
+        errors = np.linalg.norm(apply(result.T(), targets) - truth.ct_to_base(targets), axis=1)
+        section["tre_mm"] = {
+            "median": float(np.median(errors)),
+            "p90": float(np.percentile(errors, 90)),
+            "max": float(errors.max()),
+            "per_target": errors.tolist(),
         }
-        truth = getattr(ctx.resources, "truth", None)
-        if truth is not None and "targets" in ctx:
-            targets = np.asarray(ctx.get("targets"), dtype=float)
-            errors = np.linalg.norm(apply(result.T(), targets) - truth.ct_to_base(targets), axis=1)
-            section["tre_mm"] = {"median": float(np.median(errors)), "p90": float(np.percentile(errors, 90)), "max": float(errors.max()), "per_target": errors.tolist()}
-        if ctx.recorder is not None:
-            ctx.recorder.set_section("registration", section)
+    if ctx.recorder is not None:
+        ctx.recorder.set_section("registration", section)

@@ -27,7 +27,7 @@ from liverfsm.geometry import apply, centroid_mm, image_T_physical_from_index, i
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.contact import HSV, body_mask
 from liverfsm.states.motion import ContactLost, PressParams, rig_of, touch_down
-from liverfsm.states.register import SUPINE_FEET_PLUS_X
+from liverfsm.states.register import SUPINE_FEET_PLUS_X, report_registration
 from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
 from liverfsm.vision.register import resample_crop
 from liverfsm.vision.volume import hv_volume_from_labels
@@ -212,7 +212,7 @@ class SurfaceRegister(State):
         )
         ctx.set("registration", result)
         ctx.log(f"surface registration: RMS {rms:.2f} mm, quality {quality:.2f}, HV Dice {result.before.dice:.2f} -> {result.after.dice:.2f}")
-        self._report(ctx, result)
+        report_registration(ctx, result, "surface", rms_mm=result.rms_mm)
         if quality < p.min_quality:
             return "poor_fit"
         ctx.set("T_base_from_ct", T_base_from_ct)
@@ -228,22 +228,3 @@ class SurfaceRegister(State):
         pts = np.stack([(u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z], axis=1)
         return apply(frame.T_base_from_camera, pts)
 
-    @staticmethod
-    def _report(ctx: Context, result: SurfaceRegistration) -> None:
-        section = {
-            "method": "surface",
-            "attempt": ctx.attempt,
-            "before": result.before.model_dump(),
-            "after": result.after.model_dump(),
-            "quality": result.quality,
-            "rms_mm": result.rms_mm,
-            "wall_time_s": result.wall_time_s,
-            "start_yaw_deg": result.start_yaw_deg,
-        }
-        truth = getattr(ctx.resources, "truth", None)
-        if truth is not None and "targets" in ctx:
-            targets = np.asarray(ctx.get("targets"), dtype=float)
-            errors = np.linalg.norm(apply(result.T(), targets) - truth.ct_to_base(targets), axis=1)
-            section["tre_mm"] = {"median": float(np.median(errors)), "p90": float(np.percentile(errors, 90)), "max": float(errors.max()), "per_target": errors.tolist()}
-        if ctx.recorder is not None:
-            ctx.recorder.set_section("registration", section)
