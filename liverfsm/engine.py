@@ -59,7 +59,6 @@ class RunResult(BaseModel):
 class Attempt:
     outcome: str | None  # None when cancelled or failed
     reason: CancelReason | None = None
-    wall_s: float = 0.0
 
 
 class _Model:
@@ -319,37 +318,37 @@ class Engine:
                 cancelled_at = cancelled_at or now
                 if now - cancelled_at > self.cancel_grace_s:
                     self.recorder.event("abandoned", state=name, grace_s=self.cancel_grace_s, reason=token.reason.model_dump() if token.reason else None)
-                    return Attempt(None, token.reason, now - wall0)
+                    return Attempt(None, token.reason)
         wall = time.monotonic() - wall0
         if "error" in box:
             exc = box["error"]
             self.recorder.event("error", state=name, attempt=attempt, error=f"{type(exc).__name__}: {exc}", traceback=box["traceback"])
             self.recorder.log_text(f"{name} raised {type(exc).__name__}: {exc}", level="ERROR")
-            return Attempt(None, CancelReason(kind="error", detail=f"{name}: {type(exc).__name__}: {exc}"), wall)
+            return Attempt(None, CancelReason(kind="error", detail=f"{name}: {type(exc).__name__}: {exc}"))
         if "cancelled" in box or "outcome" not in box:
             reason = box.get("cancelled") or token.reason or CancelReason(kind="error", detail="stopped")
             self.recorder.event("cancelled", state=name, attempt=attempt, reason=reason)
             self.recorder.log_text(f"{name} stopped: {reason.kind}: {reason.detail}", level="WARN")
-            return Attempt(None, reason, wall)
+            return Attempt(None, reason)
         outcome = box["outcome"]
         if outcome not in rs.plugin.outcomes:
             detail = f"{name} returned {outcome!r}, which plugin {rs.spec.plugin!r} does not declare"
             self.recorder.event("error", state=name, error=detail)
-            return Attempt(None, CancelReason(kind="error", detail=detail), wall)
+            return Attempt(None, CancelReason(kind="error", detail=detail))
         if token.is_cancelled() and token.reason is not None and token.reason.kind != "timeout":
             # a signal or trip that landed after the work finished still aborts
-            return Attempt(None, token.reason, wall)
+            return Attempt(None, token.reason)
         if rs.guard is not None:
             try:
                 ok = rs.guard.evaluate(ctx.get)
             except (GuardError, KeyError) as exc:
                 self.recorder.event("error", state=name, error=f"guard: {exc}")
-                return Attempt(None, CancelReason(kind="error", detail=f"{name} guard: {exc}"), wall)
+                return Attempt(None, CancelReason(kind="error", detail=f"{name} guard: {exc}"))
             self.recorder.event("guard", state=name, guard=rs.guard.text, value=ok)
             if not ok:
                 outcome = GUARD_FAILED
         self.recorder.event("outcome", state=name, attempt=attempt, outcome=outcome, wall_s=wall)
-        return Attempt(outcome, None, wall)
+        return Attempt(outcome, None)
 
     def _backoff(self, resources: Resources, delay_s: float) -> CancelReason | None:
         """Wait on the mission clock; a signal or trip during the wait aborts."""

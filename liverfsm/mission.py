@@ -9,7 +9,7 @@ state map, an optional guard, retry policy, timeout and operator approval, or a 
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
@@ -132,7 +132,6 @@ class LoadedMission:
     monitors: list[tuple[str, Any, BaseModel]]
     inputs: dict[str, tuple[type[Input], BaseModel]]
     base_dir: str = "."
-    warnings: list[str] = field(default_factory=list)
 
     @property
     def name(self) -> str:
