@@ -4,10 +4,12 @@
 
 Starts the fake UR controller (a separate process, flat slab), connects UR5eRobot with a
 45 N force limit, and per trial starts a 50 mm/s move, injects an 80 N force spike through
-the control port and measures, on the shared monotonic clock: the trip tick -> the stop
-command processed by the controller (the reaction the design promises within one 2 ms
-control cycle), and the spike onset -> the stop (adds the RTDE state latency). Prints medians
-and worst cases.
+the control port and measures: in control cycles, the cycle whose state tripped the
+watchdog -> the cycle in which the controller processed the stop (the design promises the
+next one: 1 cycle, 2 ms at 500 Hz); on the shared monotonic clock, the client seeing the
+tripping state -> the stop processed, and the spike onset -> the stop. Also the CPU share
+the monitor thread's polling costs while the arm stands still. Prints medians and worst
+cases.
 """
 
 from __future__ import annotations
@@ -55,7 +57,11 @@ def main() -> int:
         robot.connect()
         start = probe_down_pose(np.array([500.0, 0.0, 250.0]))
         goal = probe_down_pose(np.array([600.0, 0.0, 250.0]))
-        react, onset = [], []
+        dt = 1.0 / robot.settings.rtde_frequency_hz
+        cpu0, wall0 = time.process_time(), time.monotonic()
+        time.sleep(2.0)
+        idle_cpu = (time.process_time() - cpu0) / (time.monotonic() - wall0)
+        react, onset, cycles = [], [], []
         for _ in range(args.trials):
             scope.enter(CancelToken())
             robot.move_linear(start, 200.0, 1500.0)
@@ -73,15 +79,20 @@ def main() -> int:
             time.sleep(0.15)
             rec = robot.reactions[-1]
             events = control_request(args.host, {"op": "events", "since": rec.trip_mono - 1.0})["events"]
-            stop_t = min(e["t"] for e in events if e["kind"] == "stop_received" and e["t"] >= rec.trip_mono)
+            stop = min((e for e in events if e["kind"] == "stop_received" and e["t"] >= rec.trip_mono), key=lambda e: e["t"])
+            stop_t = stop["t"]
+            cycles.append(stop["detail"]["tick"] - (round(rec.trip_timestamp / dt) - 1))
             fault_t = max(e["t"] for e in events if e["kind"] == "fault" and e["t"] <= rec.trip_mono)
             react.append(stop_t - rec.trip_mono)
             onset.append(stop_t - fault_t)
             time.sleep(0.1)
         ms = lambda xs: f"median {1e3 * statistics.median(xs):.2f} ms, worst {1e3 * max(xs):.2f} ms"  # noqa: E731
         print(f"trials: {args.trials}")
+        print(f"tripping cycle -> cycle that processed the stop: median {statistics.median(cycles):.0f}, worst {max(cycles)} "
+              f"(1 = the next control cycle); per trial {cycles}")
         print(f"trip tick -> controller processed the stop: {ms(react)}")
         print(f"force spike onset -> controller processed the stop: {ms(onset)}")
+        print(f"monitor thread polling, arm idle: {100 * idle_cpu:.1f} % of one core (whole process)")
         return 0
     finally:
         if robot is not None:

@@ -82,6 +82,9 @@ class UR5eSettings(BaseModel):
     controller_watchdog_hz: float | None = Field(
         10.0, gt=0, description="controller stops the program when not kicked at this rate (None: off)"
     )
+    monitor_poll_s: float = Field(
+        0.0002, gt=0, le=0.002, description="how often the monitor thread looks for a new controller state"
+    )
     force_filter_s: float = Field(0.01, gt=0, description="low-pass time constant of the contact detector")
     in_contact_n: float = Field(2.0, gt=0, description="force norm above which a tick counts as in contact")
     admittance_period_ticks: int = Field(5, ge=1, description="force hold: one admittance update per this many ticks")
@@ -141,8 +144,35 @@ class ReactionRecord:
 
     trip: Trip
     trip_mono: float
+    trip_timestamp: float = float("nan")  # the controller's timestamp of the state that tripped
     stop_sent_mono: float = float("nan")
     stop_done_mono: float = float("nan")
+
+
+@dataclass
+class _Deadline:
+    """A time limit on the controller's clock (its RTDE timestamps), with a wall-clock backstop.
+
+    On a real controller the two clocks run together. A simulated controller on a busy
+    machine runs slower than the wall clock, and a move then takes longer in wall time
+    without being late; the wall backstop (``wall_factor`` times the limit) still ends a
+    wait on a controller whose clock stopped.
+    """
+
+    start_timestamp: float
+    start_mono: float
+    seconds: float
+    wall_factor: float = 4.0
+
+    def expired(self, state: _State) -> bool:
+        return (
+            state.timestamp - self.start_timestamp > self.seconds
+            or time.monotonic() - self.start_mono > self.wall_factor * self.seconds
+        )
+
+    def elapsed_s(self, state: _State) -> float:
+        """Controller seconds since the start."""
+        return state.timestamp - self.start_timestamp
 
 
 @dataclass
@@ -284,7 +314,14 @@ class UR5eRobot:
 
     # -- the monitor thread -----------------------------------------------------------------
     def _monitor(self) -> None:
-        next_t = time.monotonic()
+        """Wait for each new controller state, run the watchdogs on it, then publish it.
+
+        The state is polled every ``monitor_poll_s`` (a fraction of the RTDE period) rather
+        than once per period, so a new state is seen within a fraction of a cycle; and the
+        watchdogs run before the state is published, so a motion thread woken by it cannot
+        hold the interpreter while a stop is due. Together these put a watchdog's stop into
+        the controller's next control cycle (``benchmarks/ur5e_watchdog_reaction.py``).
+        """
         last_ts = -1.0
         # kick the controller's watchdog by the clock, four times per its period: counting
         # states instead stretches the kicks past the period when the state rate drops (a
@@ -293,17 +330,15 @@ class UR5eRobot:
         kick_period = 1.0 / (4.0 * hz) if hz else None
         last_kick = time.monotonic()
         last_cycle = time.monotonic()
+        poll_s = self.settings.monitor_poll_s
+        expected = time.monotonic()  # when the next controller state is due
         while not self._stop_thread.is_set():
             now = time.monotonic()
             self.max_monitor_gap_s = max(self.max_monitor_gap_s, now - last_cycle)
             last_cycle = now
-            if next_t > now:
-                time.sleep(next_t - now)
-            next_t += self._period
-            if time.monotonic() - next_t > 0.05:
-                next_t = time.monotonic()
             link = self._link
             if link is None:
+                time.sleep(self._period)
                 continue
             try:
                 if not (link.receive.isConnected() and link.control.isConnected()):
@@ -311,13 +346,17 @@ class UR5eRobot:
                         self._lost = "the controller closed the RTDE connection"
                         log.error("UR controller at %s: %s", self.settings.host, self._lost)
                     self._state_event.set()
+                    time.sleep(self._period)
                     continue
-                if kick_period is not None and time.monotonic() - last_kick >= kick_period and self._kick(link):
+                if kick_period is not None and now - last_kick >= kick_period and self._kick(link):
                     last_kick = time.monotonic()
                 ts = link.receive.getTimestamp()
                 if ts == last_ts:
+                    # sleep through most of the period, then look often near the state's due time
+                    time.sleep(max(poll_s, expected - 2.0 * poll_s - time.monotonic()))
                     continue
                 last_ts = ts
+                expected = time.monotonic() + self._period
                 state = _State(
                     time.monotonic(),
                     ts,
@@ -330,11 +369,8 @@ class UR5eRobot:
                 if self._lost is None:
                     self._lost = f"reading the controller state failed: {e}"
                 self._state_event.set()
+                time.sleep(self._period)
                 continue
-            self._filtered += self._alpha * (state.force - self._filtered)
-            self._state = state
-            self._state_event.set()
-            self._ticks += 1
             if self.watchdogs is not None and self._tick_watchdogs:
                 f = state.force
                 tick = RobotTick(
@@ -344,9 +380,13 @@ class UR5eRobot:
                 if trip is not None:
                     self._tick_watchdogs = False  # one trip per motion; the next motion re-arms
                     if self.watchdogs.armed:
-                        record = ReactionRecord(trip, state.t_mono)
+                        record = ReactionRecord(trip, state.t_mono, state.timestamp)
                         self.reactions.append(record)
                         self._halt(record)
+            self._filtered += self._alpha * (state.force - self._filtered)
+            self._state = state
+            self._state_event.set()
+            self._ticks += 1
 
     def _kick(self, link: _Link) -> bool:
         """Kick the controller-side watchdog unless a command holds the link (it kicks too); True when sent."""
@@ -471,6 +511,11 @@ class UR5eRobot:
             raise ProtectiveStop(self.safety_status().detail)
         return state
 
+    def _deadline(self, seconds: float) -> _Deadline:
+        """A limit of ``seconds`` from the newest controller state (see :class:`_Deadline`)."""
+        state = self._state
+        return _Deadline(state.timestamp if state is not None else 0.0, time.monotonic(), seconds)
+
     def _check_motion(self, speed_mm_s: float, accel_mm_s2: float) -> None:
         s = self.settings
         if not (0 < speed_mm_s <= s.max_speed_mm_s):
@@ -500,8 +545,8 @@ class UR5eRobot:
             return
         T_start = self.tcp_pose()
         duration = trapezoid_duration_s(linear_path_length_mm(T_start, T_goal), speed_mm_s, accel_mm_s2)
+        deadline = self._deadline(duration + self.settings.move_timeout_margin_s)
         self._send("move", "moveL", ur_pose_from_T(T_goal), speed_mm_s / 1000.0, accel_mm_s2 / 1000.0, True)
-        deadline = time.monotonic() + duration + self.settings.move_timeout_margin_s
         link = self._require_link()
         while True:
             state = self._poll()
@@ -509,7 +554,7 @@ class UR5eRobot:
             running = link.control.getAsyncOperationProgressEx().isAsyncOperationRunning()
             if not running:
                 break
-            if time.monotonic() > deadline:
+            if deadline.expired(state):
                 self._halt()
                 raise TimeoutError(f"moveL did not finish within {duration + self.settings.move_timeout_margin_s:.1f} s")
         self._mode = "idle"
@@ -535,7 +580,7 @@ class UR5eRobot:
         z_corr, rate, acc, n = 0.0, 0.0, 0.0, 0
         calm = 0  # consecutive windows inside half the band (the force lags the command)
         settle = round(self.settings.hold_settle_s / dt)
-        t0 = time.monotonic()
+        clock = self._deadline(float("inf"))
         k = 0
         try:
             while k < len(path) + settle:
@@ -549,8 +594,8 @@ class UR5eRobot:
                     step = -hold.gain_mm_per_n * err if abs(err) > 0.25 * hold.tolerance_n else 0.0
                     rate = step / n_win
                 z_corr = min(hold.max_correction_mm, max(-hold.max_correction_mm, z_corr + rate))
-                # keep to the wall clock: skip samples of the path a late tick missed
-                k = max(k + 1, int((time.monotonic() - t0) / dt))
+                # keep to the controller's clock: skip samples of the path a late tick missed
+                k = max(k + 1, int(clock.elapsed_s(state) / dt))
                 T = (path[min(k, len(path) - 1)] if path else T_goal).copy()
                 T[2, 3] += z_corr
                 self._send("servo", "servoL", ur_pose_from_T(T), 0.5, 0.5, dt, 0.1, 300.0)
@@ -581,8 +626,8 @@ class UR5eRobot:
         p0 = self.tcp_pose()[:3, 3]
         self._filtered = np.asarray(self._require_link().receive.getActualTCPForce()[:3], dtype=float)
         xd = [*(d * speed_mm_s / 1000.0).tolist(), 0.0, 0.0, 0.0]
+        deadline = self._deadline(trapezoid_duration_s(max_travel_mm, speed_mm_s, self.settings.contact_accel_mm_s2) + self.settings.move_timeout_margin_s)
         self._send("speed", "speedL", xd, self.settings.contact_accel_mm_s2 / 1000.0, 0.0)
-        timeout = time.monotonic() + trapezoid_duration_s(max_travel_mm, speed_mm_s, self.settings.contact_accel_mm_s2) + self.settings.move_timeout_margin_s
         found = False
         try:
             while True:
@@ -593,7 +638,7 @@ class UR5eRobot:
                     break
                 if float((state.T[:3, 3] - p0) @ d) >= max_travel_mm:
                     break
-                if time.monotonic() > timeout:
+                if deadline.expired(state):
                     raise TimeoutError("move_until_contact did not reach its travel in time")
         finally:
             if self._mode == "speed" and not self._halted:
@@ -620,11 +665,11 @@ class UR5eRobot:
         self._halt()
 
     def settle(self, seconds: float) -> None:
-        """Hold still for ``seconds`` while the cancel scope, safety and link stay checked."""
+        """Hold still for ``seconds`` (controller time) while the cancel scope, safety and link stay checked."""
         self._begin()
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self._poll()
+        deadline = self._deadline(seconds)
+        while not deadline.expired(self._poll()):
+            pass
 
     sleep = settle
 

@@ -373,11 +373,11 @@ class ControlScript:
                 ctl.motion = ServoMotion(target, ctl.params.servo_max_speed_mm_s)
             self.mode = "servo"
         elif cmd in (15, 16):  # speed_stop, servo_stop: kill the thread, then stopl
-            ctl.log("stop_received", cmd=cmd)
+            ctl.log("stop_received", cmd=cmd, tick=ctl.ticks)
             self._stop_motion_blocking(self.in_f(0) * 1000.0)
             self._done()
         elif cmd in (33, 34):  # stopl / stopj
-            ctl.log("stop_received", cmd=cmd)
+            ctl.log("stop_received", cmd=cmd, tick=ctl.ticks)
             self._finish_async_move()
             decel = self.in_f(0) * 1000.0
             if self.in_i(1) == 1:
@@ -533,7 +533,9 @@ class FakeURController:
         pstop = self.protective_active()
         safety_bits = SAFETY_BIT_PROTECTIVE if pstop else SAFETY_BIT_NORMAL
         values: dict[str, object] = {
-            "timestamp": time.monotonic() - self.start_t,
+            # like a real controller: one period per control cycle, so a client can tell
+            # in which cycle a state was produced (the stop-reaction benchmark counts cycles)
+            "timestamp": self.ticks * self.dt,
             "actual_TCP_pose": pose,
             "target_TCP_pose": pose,
             "actual_TCP_speed": speed,

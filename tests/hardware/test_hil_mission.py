@@ -53,11 +53,6 @@ FAST: list[str] = [
     "states.Image.params.eps_mm=2",
     "states.Lift.params.speed_mm_s=40",
     "states.SafeRetract.params.speed_mm_s=40",
-    # off: on two cores at a load average of 7-13 the controller-side RTDE watchdog (10 Hz, and even 2 Hz)
-    # stopped the program mid-move now and then with the client's monitor thread cycling every <= 10 ms;
-    # not yet explained (the fake's rtde_watchdog event now logs the register's age and its own tick gap).
-    # The link-loss behaviour it guards is tested in test_ur5e.py.
-    "drivers.robot.controller_watchdog_hz=null",
 ]
 N_TARGETS = 2  # of the phantom's default targets
 

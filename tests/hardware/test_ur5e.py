@@ -154,7 +154,7 @@ def test_force_hold_keeps_the_force_in_band_over_a_tilted_body(fresh) -> None:
 def test_force_watchdog_stops_the_arm_within_a_control_cycle(fresh) -> None:
     fake, robot, scope = fresh
     robot.watchdogs.monitors = [ForceLimit("force_limit", ForceLimitParams(max_force_n=45.0))]
-    reactions = []
+    reactions, cycles = [], []
     for k in range(3):
         scope.enter(CancelToken())
         start = probe_down_pose(np.array([START[0], 0.0, START[2]]))
@@ -167,18 +167,24 @@ def test_force_watchdog_stops_the_arm_within_a_control_cycle(fresh) -> None:
         assert err.value.reason.monitor == "force_limit"
         record = robot.reactions[-1]
         time.sleep(0.05)  # the main thread raises on the cancel while the monitor thread still sends the stop
-        seen = [e["t"] for e in fake.events(record.trip_mono - 1.0) if e["kind"] == "stop_received" and e["t"] >= record.trip_mono]
-        assert seen, f"the controller never saw the watchdog's stop: {record}"
-        reactions.append(seen[0] - record.trip_mono)
+        stops = [e for e in fake.events(record.trip_mono - 1.0) if e["kind"] == "stop_received" and e["t"] >= record.trip_mono]
+        assert stops, f"the controller never saw the watchdog's stop: {record}"
+        # cycles from the one whose state tripped the watchdog to the one that processed the stop
+        tripping_cycle = round(record.trip_timestamp * 500.0) - 1
+        cycles.append(stops[0]["detail"]["tick"] - tripping_cycle)
+        reactions.append(stops[0]["t"] - record.trip_mono)
         time.sleep(0.05)
         status = fake.status()
         time.sleep(0.2)  # let the spike end before the next round
         assert np.linalg.norm(status["velocity_mm_s"]) < 1e-6
         assert status["tcp_pose_mm"][0][3] < START[0] + 30.0
-    worst = max(reactions)
-    print(f"watchdog trip -> controller sees the stop: worst {worst * 1e3:.2f} ms, all {[round(r * 1e3, 2) for r in reactions]} ms")
-    # one control cycle is 2 ms; a shared 2-core CI box gets slack for scheduling
-    assert worst < 0.010
+    print(f"watchdog: tripping cycle -> stop processed in {cycles} cycles; client saw the trip -> stop processed "
+          f"{[round(r * 1e3, 2) for r in reactions]} ms")
+    # the design: the stop lands in the next control cycle (2 ms at 500 Hz); the benchmark
+    # (benchmarks/ur5e_watchdog_reaction.py) measures 20 trials on a quiet machine, this test
+    # on a shared CI box allows a late cycle in one of the three
+    assert sorted(cycles)[1] == 1
+    assert max(cycles) <= 3
 
 
 def test_protective_stop_is_reported_and_unlocked(fake_factory) -> None:
