@@ -289,7 +289,7 @@ class SimRig(Rig):
         phantom = self.world.phantom
         return {
             "ct": phantom.ct_image(),
-            "hv_label": phantom.hv_label_image(),
+            "hv_label": phantom.annotation_image(),
             "targets": phantom.default_targets_ct_mm(),
         }
 

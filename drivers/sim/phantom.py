@@ -100,6 +100,11 @@ class PhantomSpec(BaseModel):
     ct_spacing_mm: float = Field(0.8, gt=0.2, le=3.0, description="isotropic CT voxel size")
     ct_margin_mm: float = Field(6.0, ge=0, description="air around the body in the CT")
     ct_noise_hu: float = Field(12.0, ge=0, description="std of the CT's Gaussian noise")
+    annotation_ivc_margin_mm: float | None = Field(
+        40.0,
+        gt=0,
+        description="the CT annotation keeps the IVC only this far inferior and superior of the confluence (None: whole)",
+    )
     fat_mm: Range = Field((8.0, 14.0), description="subcutaneous fat thickness")
     liver_depth_min_mm: float = Field(16.0, ge=0, description="abdominal wall in front of the liver")
     confluence_x_mm: Range = Field((-35.0, -15.0), description="x of the HV confluence (inferior of the dome)")
@@ -188,6 +193,7 @@ class Phantom:
     fat_mm: float
     _ct: sitk.Image | None = field(default=None, repr=False)
     _hv: sitk.Image | None = field(default=None, repr=False)
+    _annotation: sitk.Image | None = field(default=None, repr=False)
 
     # -- body surface -------------------------------------------------------------------
     def surface_z_mm(self, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
@@ -232,6 +238,32 @@ class Phantom:
             hv = np.where(lab <= int(HVLabel.PORTAL), lab, 0).astype(np.uint8)
             self._hv = self._ct_geometry(sitk.GetImageFromArray(hv))
         return self._hv
+
+    def annotation_image(self) -> sitk.Image:
+        """The HV annotation a radiologist would draw in this CT (the mission's ``hv_label`` input).
+
+        The hepatic and portal veins whole, the IVC only near the confluence
+        (``annotation_ivc_margin_mm`` along inferior-superior): the veins are the landmark,
+        and nobody traces the IVC down the whole abdomen to annotate them. The full label
+        (:meth:`hv_label_image`) stays the simulator's ground truth. An annotation with the
+        IVC's full length also moves the paper's centroid start of registration 15-25 mm
+        along inferior-superior (docs/evaluation-notes.md).
+        """
+        if self._annotation is None:
+            hv = self.hv_label_image()
+            margin = self.spec.annotation_ivc_margin_mm
+            if margin is None:
+                self._annotation = hv
+            else:
+                arr = sitk.GetArrayFromImage(hv)  # (k, j, i) = (S, P, L)
+                conf_s = float(apply(self.T_ct_from_phantom, np.asarray(self.confluence_mm))[2])
+                s = hv.GetOrigin()[2] + np.arange(arr.shape[0]) * hv.GetSpacing()[2]
+                far = (np.abs(s - conf_s) > margin)[:, None, None]
+                arr[far & (arr == int(HVLabel.IVC))] = 0
+                out = sitk.GetImageFromArray(arr)
+                out.CopyInformation(hv)
+                self._annotation = out
+        return self._annotation
 
     # -- targets -------------------------------------------------------------------------
     def in_liver_parenchyma(self, points_mm: np.ndarray, clearance_mm: float = 4.0) -> np.ndarray:
@@ -540,7 +572,7 @@ class PhantomDescription(BaseModel):
 
 
 def write_phantom(phantom: Phantom, out_dir: Path) -> PhantomFiles:
-    """Write ct.nii.gz, hv_label.nii.gz, targets.json and phantom.json into ``out_dir``."""
+    """Write ct.nii.gz, hv_label.nii.gz (the annotation), targets.json and phantom.json into ``out_dir``."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     files = PhantomFiles(
@@ -551,7 +583,7 @@ def write_phantom(phantom: Phantom, out_dir: Path) -> PhantomFiles:
     )
     ct = phantom.ct_image()
     sitk.WriteImage(ct, str(files.ct), useCompression=True)
-    sitk.WriteImage(phantom.hv_label_image(), str(files.hv_label), useCompression=True)
+    sitk.WriteImage(phantom.annotation_image(), str(files.hv_label), useCompression=True)
     targets = TargetsFile(targets_ct_mm=[tuple(map(float, p)) for p in phantom.default_targets_ct_mm()])
     files.targets.write_text(targets.model_dump_json(indent=2))
     conf_ct = apply(phantom.T_ct_from_phantom, phantom.confluence_mm)

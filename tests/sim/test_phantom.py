@@ -70,18 +70,32 @@ def test_same_seed_same_phantom_without_the_cache() -> None:
     assert np.array_equal(sitk.GetArrayFromImage(a.ct_image()), sitk.GetArrayFromImage(b.ct_image()))
 
 
+def test_the_annotation_keeps_the_ivc_only_near_the_confluence() -> None:
+    ph = make_phantom(3, PhantomSpec(ct_spacing_mm=1.6))
+    full, ann = sitk.GetArrayFromImage(ph.hv_label_image()), sitk.GetArrayFromImage(ph.annotation_image())
+    s_mm = ph.hv_label_image().GetOrigin()[2] + np.arange(full.shape[0]) * 1.6
+    conf_s = apply(ph.T_ct_from_phantom, ph.confluence_mm)[2]
+    ivc_s = lambda lab: s_mm[np.nonzero((lab == HVLabel.IVC).any(axis=(1, 2)))[0]]  # noqa: E731
+    assert np.ptp(ivc_s(full)) > 250.0  # the IVC runs the body's length (300 mm)
+    assert np.all(np.abs(ivc_s(ann) - conf_s) <= 40.0) and np.ptp(ivc_s(ann)) > 75.0
+    for label in (HVLabel.RHV, HVLabel.MHV, HVLabel.LHV, HVLabel.PORTAL):  # the veins stay whole
+        assert np.array_equal(full == label, ann == label)
+    whole = make_phantom(3, PhantomSpec(ct_spacing_mm=1.6, annotation_ivc_margin_mm=None))
+    assert np.array_equal(sitk.GetArrayFromImage(whole.annotation_image()), full)
+
+
 def test_ct_and_label_survive_a_nifti_round_trip(tmp_path) -> None:
     ph = make_phantom(2, PhantomSpec(ct_spacing_mm=1.6))
     files = write_phantom(ph, tmp_path)
     ct, hv = sitk.ReadImage(str(files.ct)), sitk.ReadImage(str(files.hv_label))
-    for img, ref in ((ct, ph.ct_image()), (hv, ph.hv_label_image())):
+    for img, ref in ((ct, ph.ct_image()), (hv, ph.annotation_image())):
         assert img.GetSize() == ref.GetSize()
         np.testing.assert_allclose(img.GetSpacing(), ref.GetSpacing(), atol=1e-5)
         np.testing.assert_allclose(img.GetOrigin(), ref.GetOrigin(), atol=1e-4)
         np.testing.assert_allclose(img.GetDirection(), np.eye(3).ravel(), atol=1e-6)
     lab = sitk.GetArrayFromImage(hv)
     assert set(np.unique(lab).tolist()) == {int(v) for v in HVLabel}
-    assert np.array_equal(lab, sitk.GetArrayFromImage(ph.hv_label_image()))
+    assert np.array_equal(lab, sitk.GetArrayFromImage(ph.annotation_image()))
     # the CT grid maps onto the phantom frame: a CT voxel of the IVC label is IVC tissue there
     idx = np.argwhere(lab == HVLabel.IVC)[100][::-1].astype(float)
     p_ct = apply(image_T_physical_from_index(hv), idx)
