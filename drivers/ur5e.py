@@ -41,6 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from liverfsm.cancel import CancelReason, CancelScope, Cancelled
 from liverfsm.clock import Clock, WallClock
 from liverfsm.drivers.base import Calibration, ForceHold, ProtectiveStop, RobotTick, SafetyStatus
+from liverfsm.drivers.safety import SAFETY_CAPS
 from liverfsm.drivers.sim.trajectory import linear_path_length_mm, linear_profile, trapezoid_duration_s
 from liverfsm.geometry import T_from_ur_pose, checked_pose, rotvec_from_matrix, ur_pose_from_T
 from liverfsm.watchdog import Trip, Watchdogs
@@ -208,6 +209,8 @@ class UR5eRobot:
         self._filtered = np.zeros(3)
         self._alpha = min(1.0, (1.0 / settings.rtde_frequency_hz) / settings.force_filter_s)
         self._tick_watchdogs = True
+        self._contact_trigger: tuple[np.ndarray, float] | None = None  # move_until_contact: (direction, N)
+        self._contact_hit = threading.Event()
         self._stop_thread = threading.Event()
         self._thread: threading.Thread | None = None
         self._period = 1.0 / settings.rtde_frequency_hz
@@ -384,6 +387,12 @@ class UR5eRobot:
                         self.reactions.append(record)
                         self._halt(record)
             self._filtered += self._alpha * (state.force - self._filtered)
+            trigger = self._contact_trigger
+            if trigger is not None and float(self._filtered @ -trigger[0]) >= trigger[1]:
+                # contact found: stop from here, as the watchdogs do, not after the motion thread wakes
+                self._contact_trigger = None
+                self._contact_hit.set()
+                self._halt()
             self._state = state
             self._state_event.set()
             self._ticks += 1
@@ -518,8 +527,15 @@ class UR5eRobot:
 
     def _check_motion(self, speed_mm_s: float, accel_mm_s2: float) -> None:
         s = self.settings
-        if not (0 < speed_mm_s <= s.max_speed_mm_s):
-            raise ValueError(f"speed {speed_mm_s} mm/s outside (0, {s.max_speed_mm_s}]")
+        if not (0 < speed_mm_s <= min(s.max_speed_mm_s, SAFETY_CAPS.max_free_speed_mm_s)):
+            raise ValueError(f"speed {speed_mm_s} mm/s outside (0, {min(s.max_speed_mm_s, SAFETY_CAPS.max_free_speed_mm_s):g}]")
+        state = self._state
+        cap = SAFETY_CAPS.max_speed_in_contact_mm_s
+        if speed_mm_s > cap and state is not None and float(np.linalg.norm(state.force)) > s.in_contact_n:
+            raise ValueError(
+                f"speed {speed_mm_s} mm/s with the probe in contact ({float(np.linalg.norm(state.force)):.1f} N) "
+                f"exceeds the safety cap {cap:g} mm/s"
+            )
         if not (0 < accel_mm_s2 <= s.max_accel_mm_s2):
             raise ValueError(f"acceleration {accel_mm_s2} mm/s^2 outside (0, {s.max_accel_mm_s2}]")
 
@@ -613,7 +629,11 @@ class UR5eRobot:
     def move_until_contact(
         self, direction: np.ndarray, speed_mm_s: float, force_threshold_n: float, max_travel_mm: float
     ) -> bool:
-        """speedL along ``direction`` until the low-passed force against it reaches the threshold."""
+        """speedL along ``direction`` until the low-passed force against it reaches the threshold.
+
+        The monitor thread checks the threshold on every controller state and stops the arm
+        itself, so the overshoot is one state's latency, not that plus the motion thread's wake-up.
+        """
         d = np.asarray(direction, dtype=float).reshape(3)
         norm = float(np.linalg.norm(d))
         if not (norm > 0 and math.isfinite(norm)):
@@ -626,21 +646,24 @@ class UR5eRobot:
         p0 = self.tcp_pose()[:3, 3]
         self._filtered = np.asarray(self._require_link().receive.getActualTCPForce()[:3], dtype=float)
         xd = [*(d * speed_mm_s / 1000.0).tolist(), 0.0, 0.0, 0.0]
+        self._contact_hit.clear()
+        self._contact_trigger = (d, force_threshold_n)
         deadline = self._deadline(trapezoid_duration_s(max_travel_mm, speed_mm_s, self.settings.contact_accel_mm_s2) + self.settings.move_timeout_margin_s)
         self._send("speed", "speedL", xd, self.settings.contact_accel_mm_s2 / 1000.0, 0.0)
         found = False
         try:
             while True:
-                state = self._poll()
-                self._check_program(self._require_link(), "move_until_contact")
-                if float(self._filtered @ -d) >= force_threshold_n:
+                if self._contact_hit.is_set():
                     found = True
                     break
+                state = self._poll()
+                self._check_program(self._require_link(), "move_until_contact")
                 if float((state.T[:3, 3] - p0) @ d) >= max_travel_mm:
                     break
                 if deadline.expired(state):
                     raise TimeoutError("move_until_contact did not reach its travel in time")
         finally:
+            self._contact_trigger = None
             if self._mode == "speed" and not self._halted:
                 with self._cmd_lock:
                     if self._link is not None and self._lost is None:
