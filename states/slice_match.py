@@ -11,7 +11,11 @@ paper's CT axial slice at the target's index, at 1 mm/px.
 ``mode: sweep`` (the default) uses the whole sweep at once instead of the best single frame:
 each frame is compared with the CT plane at its own x plus a candidate offset, and the offset
 that fits all frames best is the registration's local error along x
-(:func:`liverfsm.vision.sweep_match.sweep_offset`); ``mode: single`` is the paper's.
+(:func:`liverfsm.vision.sweep_match.sweep_offset`); ``mode: single`` is the paper's. The
+sweep's offset is kept only when it clearly beats offset 0 away from the search's edge, and
+only where the annotation covers every CT plane compared (the IVC's annotated stretch);
+otherwise the registration's g_hat_x stands. Targets within ``share_mm`` of an earlier
+sweep's centre reuse its offset.
 """
 
 from __future__ import annotations
@@ -28,8 +32,10 @@ from liverfsm.states.motion import MotionParams, move_on_body, probe_position, r
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.omia import OmiaMatcher, resample_mask
 from liverfsm.vision.segment import make_segmenter
-from liverfsm.vision.slice import ct_axial_slice_mask, ct_plane_mask
+from liverfsm.vision.slice import ct_axial_slice_mask, ct_plane_mask, label_extent_mm
 from liverfsm.vision.sweep_match import SweepMatch, sweep_offset
+
+IVC_LABEL = 1  # of the HV annotation (liverfsm.vision.volume.HEPATIC_VEIN_LABELS: IVC, RHV, MHV, LHV)
 
 
 class SliceMatchParams(StateParams):
@@ -37,6 +43,9 @@ class SliceMatchParams(StateParams):
     max_offset_mm: float = Field(10.0, ge=0, le=40, description="sweep mode: largest registration error along x searched for")
     min_gain: float = Field(
         0.02, ge=0, le=1, description="sweep mode: keep g_hat_x unless the best offset scores this much above offset 0 (flat curves carry no information)"
+    )
+    share_mm: float = Field(
+        1.0, ge=0, le=10, description="sweep mode: a target whose g_hat_x lies this close to an earlier sweep's centre reuses its offset"
     )
     search_mm: float = Field(20.0, ge=0, le=80, description="S: length of the sweep centred at g_hat_x")
     n_waypoints: int = Field(21, ge=1, le=201, description="n: waypoints over S (21 over 20 mm: 1 mm steps, as the authors)")
@@ -89,6 +98,8 @@ class SliceMatch(State):
         label = ctx.get("hv_label")
         p_branch = np.asarray(ctx.get("p_branch"), dtype=float)
         estimates: list[TargetEstimate] = []
+        extent = label_extent_mm(label, IVC_LABEL)
+        ivc_s = None if extent is None else (float(extent[0][2]), float(extent[1][2]))  # CT z = superior
         sweeps: dict[tuple[float, ...], tuple[list, list]] = {}  # targets at the same x share one sweep
         matches: dict[tuple[float, ...], SweepMatch] = {}
         for i, g in enumerate(np.asarray(ctx.get("targets"), dtype=float)):
@@ -98,6 +109,13 @@ class SliceMatch(State):
                 xs.append(g_hat[0])  # Algorithm line 4: g' itself is always scored
             xs.sort()
             key = tuple(round(x, 1) for x in xs)
+            if p.mode == "sweep" and len(xs) > 1 and key not in sweeps:
+                # the offset a sweep measures is the registration's local error along x, which
+                # varies slowly: a sweep centred within share_mm of this target's stands for it
+                near = [k for k in sweeps if abs(0.5 * (k[0] + k[-1]) - g_hat[0]) <= p.share_mm]
+                if near:
+                    key = min(near, key=lambda k: abs(0.5 * (k[0] + k[-1]) - g_hat[0]))
+                    xs = list(key)
             if key not in sweeps:
                 move_on_body(rig, g_hat[0], p_branch[1], p.motion)
                 frames, masks = [], []
@@ -113,7 +131,8 @@ class SliceMatch(State):
                     matches[key] = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
                 match = matches[key]
                 scores, offsets = match.scores, match.offsets_mm
-                r_x = g_hat[0] - (match.best_offset_mm if accept_offset(match, p.min_gain) else 0.0)
+                covered = self._annotated(p, ivc_s, T, np.asarray(xs), p_branch)
+                r_x = g_hat[0] - (match.best_offset_mm if covered and accept_offset(match, p.min_gain) else 0.0)
             else:
                 scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
                 r_x, offsets = xs[int(np.argmax(scores))], []
@@ -149,6 +168,21 @@ class SliceMatch(State):
             us = mask if p.reference == "plane" else resample_mask(mask, frame.spacing_mm, 1.0)
             scores.append(matcher.match(us, shift, normalised=p.score == "normalised").score)
         return scores
+
+    @staticmethod
+    def _annotated(p: SliceMatchParams, ivc_s: tuple[float, float] | None, T: np.ndarray, xs: np.ndarray, p_branch: np.ndarray) -> bool:
+        """Whether every CT plane the sweep is compared with lies where the IVC is annotated.
+
+        The full-vessel masks show the IVC in every frame; beyond the annotated stretch the CT
+        planes lack it, and the best offset is pulled towards the annotation, not the truth.
+        """
+        if ivc_s is None:
+            return False
+        reach = p.max_offset_mm + 0.5 * (xs[-1] - xs[0])
+        centre = 0.5 * (xs[0] + xs[-1])
+        ends = np.array([[centre - reach, p_branch[1], p_branch[2]], [centre + reach, p_branch[1], p_branch[2]]])
+        s = apply(invert(T), ends)[:, 2]
+        return bool(ivc_s[0] <= s.min() and s.max() <= ivc_s[1])
 
     @staticmethod
     def _sweep(p: SliceMatchParams, label, T, xs: np.ndarray, p_branch, frames, masks) -> SweepMatch:  # noqa: ANN001

@@ -133,3 +133,20 @@ def ct_axial_slice_mask(
     arr = sitk.GetArrayViewFromImage(hv_label)
     lut = _label_lut(labels, arr)
     return _sample_nearest(arr, lut, T_index_from_pixel, n_rows, n_cols)
+
+
+def label_extent_mm(hv_label: sitk.Image, value: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Physical bounding box (CT mm, per axis low and high) of the voxels with ``value``; None if none.
+
+    Slice matching uses it to stay where the annotation describes what the probe sees: an
+    annotator who traced the IVC only near the confluence left it out of every plane beyond,
+    while the US masks show it there.
+    """
+    arr = sitk.GetArrayViewFromImage(hv_label)  # (k, j, i)
+    hit = np.argwhere(np.asarray(arr) == value)
+    if hit.size == 0:
+        return None
+    T = image_T_physical_from_index(hv_label)
+    corners = np.array([[i, j, k] for i in (hit[:, 2].min(), hit[:, 2].max()) for j in (hit[:, 1].min(), hit[:, 1].max()) for k in (hit[:, 0].min(), hit[:, 0].max())], dtype=float)
+    pts = corners @ T[:3, :3].T + T[:3, 3]
+    return pts.min(axis=0), pts.max(axis=0)
