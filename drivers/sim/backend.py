@@ -25,7 +25,7 @@ from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault
 from liverfsm.drivers.sim.phantom import PhantomSpec, make_phantom
 from liverfsm.drivers.sim.profiles import ProfileName, SimProfile, sim_profile
 from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot
-from liverfsm.drivers.sim.ultrasound import UltrasoundSim
+from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
 from liverfsm.drivers.sim.world import (
     CalibrationError,
     PlacementRanges,
@@ -246,9 +246,9 @@ class SimProbe:
         return frame
 
     def label_image(self) -> np.ndarray:
-        """Ground-truth labels of the plane at the probe's current true pose (evaluation only)."""
+        """Ground-truth labels of the plane at the probe's current true pose, as visible (evaluation only)."""
         _, labels = self.us.render(self._T_phantom_from_probe(), self.arm.contact_force_n(), with_labels=True)
-        return labels
+        return visible_labels(labels)
 
     def _T_phantom_from_probe(self) -> np.ndarray:
         return invert(self.world.T_base_from_phantom) @ self.arm.true_probe_pose()

@@ -135,6 +135,21 @@ def ultrasound_params_for(profile: str) -> UltrasoundParams:
     raise ValueError(f"unknown ultrasound profile {profile!r} (ideal, bench, hard)")
 
 
+def visible_labels(labels: np.ndarray) -> np.ndarray:
+    """A label frame as an annotator would draw it on the B-mode image.
+
+    Beyond bone or air along a beam line (a rib's shadow, gas, a column off the body) no
+    echo returns, so nobody could mark a vessel there: such pixels are relabelled as plain
+    body tissue. Segmentation datasets and evaluations use these labels; the simulator's
+    own label frames keep the anatomy.
+    """
+    blocked = (labels == Tissue.BONE) | (labels == Tissue.AIR)
+    shadow = np.cumsum(blocked, axis=0) > 0
+    out = labels.copy()
+    out[shadow & (labels >= Tissue.IVC) & (labels <= Tissue.PORTAL)] = Tissue.BODY
+    return out
+
+
 @dataclass(slots=True)
 class UsStages:
     """One frame's intermediate results, for tests and figures."""

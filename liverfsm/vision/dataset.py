@@ -230,7 +230,7 @@ def collect_dataset(
 def collect(out_dir: str | Path, params: CollectParams, progress: bool = True) -> Manifest:
     """:func:`collect_dataset` from a ready :class:`CollectParams` (the CLI's default dataset)."""
     from liverfsm.drivers.sim.phantom import make_phantom
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -254,6 +254,7 @@ def collect(out_dir: str | Path, params: CollectParams, progress: bool = True) -
                     force = float(rng.uniform(*params.force_range_n))
                     T = probe_pose_on_surface(phantom, float(x), float(y), placement.yaw_rad)
                     image, label = sim.render(T, force, with_labels=True)
+                    label = visible_labels(label)  # nothing is labelled inside an acoustic shadow
                     has_hv = bool(np.isin(label, params.hv_labels).any())
                     keep = has_hv or rng.random() < params.keep_empty_fraction
                     if keep:

@@ -48,7 +48,7 @@ class TrainParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     model: ModelName
-    epochs: int = Field(8, ge=1)
+    epochs: int = Field(40, ge=1)
     samples_per_epoch: int | None = Field(1536, description="frames drawn per epoch (None: each frame once)")
     min_positive_share: float = Field(0.5, ge=0, le=1, description="at least this share of drawn frames has foreground")
     batch_size: int = 32
@@ -58,8 +58,8 @@ class TrainParams(BaseModel):
     input_cols: int = 64
     unet: UNetConfig = UNetConfig(base_channels=8)
     val_seeds: list[int] | None = Field(None, description="held-out phantoms for validation; default the last seed")
-    patience: int = Field(5, description="epochs without a better validation Dice before stopping")
-    max_minutes: float = Field(16.0, description="wall-clock budget; training stops after the epoch that crosses it")
+    patience: int = Field(10, description="epochs without a better validation Dice before stopping")
+    max_minutes: float = Field(60.0, description="wall-clock budget; training stops after the epoch that crosses it")
     seed: int = 0
     threads: int = 2
     dice_loss_weight: float = 1.0

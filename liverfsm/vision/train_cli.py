@@ -46,12 +46,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``train --model full|branch [--epochs N] [--data DIR] [--out DIR] [--seed N]``."""
     p = subparsers.add_parser("train", help="train an HV segmentation U-Net (full-vessel or branching-point)")
     p.add_argument("--model", choices=["full", "branch"], required=True)
-    p.add_argument("--epochs", type=int, default=8, help="at most this many epochs (early stopping may end sooner)")
+    p.add_argument("--epochs", type=int, default=40, help="at most this many epochs (early stopping may end sooner)")
     p.add_argument("--data", default=str(DEFAULT_DATA), help="dataset directory (collected if missing)")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="where <model>.pt and <model>.json go")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--threads", type=int, default=2, help="torch CPU threads (the machine is shared)")
-    p.add_argument("--max-minutes", type=float, default=16.0, help="wall-clock budget; stops after the epoch that crosses it")
+    p.add_argument("--max-minutes", type=float, default=60.0, help="wall-clock budget; stops after the epoch that crosses it")
     p.add_argument("--init", default=None, help="start from these weights (.pt), e.g. the full model for --model branch")
     p.set_defaults(func=run, command_line="")
     return p

@@ -12,7 +12,7 @@ from liverfsm.drivers.sim.deformation import (
     undeformed_from_deformed_mm,
 )
 from liverfsm.drivers.sim.phantom import Tissue, make_phantom
-from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
 from liverfsm.geometry import probe_down_pose
 
 LUMENS = [Tissue.IVC, Tissue.RHV, Tissue.MHV, Tissue.LHV, Tissue.PORTAL, Tissue.AORTA]
@@ -87,6 +87,18 @@ def test_bone_casts_a_shadow_over_20_db(phantom, bench) -> None:
     drop_db = 20 * np.log10(st.envelope[deep][:, clear].mean() / st.envelope[deep][:, shadowed].mean())
     assert drop_db > 20.0
     assert st.transmission[deep][:, shadowed].max() < 0.7
+
+
+def test_visible_labels_drop_vessels_in_a_shadow_only() -> None:
+    col = np.array([Tissue.GEL, Tissue.FAT, Tissue.MHV, Tissue.BONE, Tissue.LIVER, Tissue.RHV, Tissue.IVC], dtype=np.uint8)
+    off_body = np.array([Tissue.AIR, Tissue.AIR, Tissue.LHV, Tissue.LIVER, Tissue.PORTAL, Tissue.LIVER, Tissue.LIVER], dtype=np.uint8)
+    clear = np.array([Tissue.GEL, Tissue.LIVER, Tissue.LHV, Tissue.LIVER, Tissue.PORTAL, Tissue.IVC, Tissue.LIVER], dtype=np.uint8)
+    out = visible_labels(np.stack([col, off_body, clear], axis=1))
+    # above the rib the MHV stays; below it the RHV and IVC become plain tissue
+    assert out[:, 0].tolist() == [Tissue.GEL, Tissue.FAT, Tissue.MHV, Tissue.BONE, Tissue.LIVER, Tissue.BODY, Tissue.BODY]
+    # an uncoupled column (air under the face) shows nothing
+    assert out[:, 1].tolist() == [Tissue.AIR, Tissue.AIR, Tissue.BODY, Tissue.LIVER, Tissue.BODY, Tissue.LIVER, Tissue.LIVER]
+    assert np.array_equal(out[:, 2], clear)
 
 
 def test_posterior_enhancement_below_the_ivc(phantom) -> None:

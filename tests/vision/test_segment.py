@@ -115,7 +115,7 @@ def test_unet_from_package_shapes_and_speed_budget_input() -> None:
 def _fresh_twin_frames(seed: int, n: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """An Acquire-like sweep (1.5 mm steps along x over the confluence) on a phantom no model saw."""
     from liverfsm.drivers.sim.phantom import make_phantom
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
     from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask, probe_pose_on_surface
 
     phantom = make_phantom(seed)
@@ -127,6 +127,7 @@ def _fresh_twin_frames(seed: int, n: int = 24) -> tuple[np.ndarray, np.ndarray, 
         force = float(rng.uniform(12.0, 28.0))
         T = probe_pose_on_surface(phantom, c[0] + dx, c[1] + 4.0, 0.03)
         img, lab = sim.render(T, force, with_labels=True)
+        lab = visible_labels(lab)
         images.append(img)
         full.append(np.isin(lab, HV_LABELS))
         branch.append(branch_mask(lab, sim.pixel_points_phantom_mm(T, force), c, BRANCH_LABELS, 25.0))
