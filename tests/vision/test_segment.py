@@ -20,7 +20,7 @@ from liverfsm.vision.segment import (
 )
 
 # Floors for the shipped weights on a fresh phantom (seed 321, bench, an Acquire-like sweep).
-# Measured with the shipped weights: full Dice 0.70, branch Dice 0.81 (classical full 0.12).
+# Measured with the shipped weights: full Dice 0.883, branch Dice 0.914 (classical full 0.15).
 FULL_DICE_FLOOR = 0.85  # measured 0.883 (weights of 2026-12-12 03:45)
 BRANCH_DICE_FLOOR = 0.85  # measured 0.914
 
