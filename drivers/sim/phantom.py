@@ -101,7 +101,7 @@ class PhantomSpec(BaseModel):
     ct_margin_mm: float = Field(6.0, ge=0, description="air around the body in the CT")
     ct_noise_hu: float = Field(12.0, ge=0, description="std of the CT's Gaussian noise")
     annotation_ivc_margin_mm: float | None = Field(
-        40.0,
+        80.0,
         gt=0,
         description="the CT annotation keeps the IVC only this far inferior and superior of the confluence (None: whole)",
     )
@@ -242,12 +242,13 @@ class Phantom:
     def annotation_image(self) -> sitk.Image:
         """The HV annotation a radiologist would draw in this CT (the mission's ``hv_label`` input).
 
-        The hepatic and portal veins whole, the IVC only near the confluence
-        (``annotation_ivc_margin_mm`` along inferior-superior): the veins are the landmark,
-        and nobody traces the IVC down the whole abdomen to annotate them. The full label
-        (:meth:`hv_label_image`) stays the simulator's ground truth. An annotation with the
-        IVC's full length also moves the paper's centroid start of registration 15-25 mm
-        along inferior-superior (docs/evaluation-notes.md).
+        The hepatic and portal veins whole, the IVC only along the liver
+        (``annotation_ivc_margin_mm`` either side of the confluence, inferior-superior): the
+        veins are the landmark, and nobody traces the IVC down the whole abdomen to annotate
+        them. The full label (:meth:`hv_label_image`) stays the simulator's ground truth. An
+        annotation with the IVC's full length moves the paper's centroid start of registration
+        15-25 mm along inferior-superior; one cropped to 40 mm leaves the grid targets' slices
+        without the IVC the US masks show (docs/evaluation-notes.md).
         """
         if self._annotation is None:
             hv = self.hv_label_image()

@@ -77,7 +77,7 @@ def test_the_annotation_keeps_the_ivc_only_near_the_confluence() -> None:
     conf_s = apply(ph.T_ct_from_phantom, ph.confluence_mm)[2]
     ivc_s = lambda lab: s_mm[np.nonzero((lab == HVLabel.IVC).any(axis=(1, 2)))[0]]  # noqa: E731
     assert np.ptp(ivc_s(full)) > 250.0  # the IVC runs the body's length (300 mm)
-    assert np.all(np.abs(ivc_s(ann) - conf_s) <= 40.0) and np.ptp(ivc_s(ann)) > 75.0
+    assert np.all(np.abs(ivc_s(ann) - conf_s) <= 80.0) and np.ptp(ivc_s(ann)) > 155.0
     for label in (HVLabel.RHV, HVLabel.MHV, HVLabel.LHV, HVLabel.PORTAL):  # the veins stay whole
         assert np.array_equal(full == label, ann == label)
     whole = make_phantom(3, PhantomSpec(ct_spacing_mm=1.6, annotation_ivc_margin_mm=None))
