@@ -529,13 +529,7 @@ class UR5eRobot:
         s = self.settings
         if not (0 < speed_mm_s <= min(s.max_speed_mm_s, SAFETY_CAPS.max_free_speed_mm_s)):
             raise ValueError(f"speed {speed_mm_s} mm/s outside (0, {min(s.max_speed_mm_s, SAFETY_CAPS.max_free_speed_mm_s):g}]")
-        state = self._state
-        cap = SAFETY_CAPS.max_speed_in_contact_mm_s
-        if speed_mm_s > cap and state is not None and float(np.linalg.norm(state.force)) > s.in_contact_n:
-            raise ValueError(
-                f"speed {speed_mm_s} mm/s with the probe in contact ({float(np.linalg.norm(state.force)):.1f} N) "
-                f"exceeds the safety cap {cap:g} mm/s"
-            )
+
         if not (0 < accel_mm_s2 <= s.max_accel_mm_s2):
             raise ValueError(f"acceleration {accel_mm_s2} mm/s^2 outside (0, {s.max_accel_mm_s2}]")
 

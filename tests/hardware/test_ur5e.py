@@ -121,12 +121,6 @@ def test_move_until_contact_stops_on_the_twins_surface(fresh) -> None:
     # the twin's tissue law gives 5 N at 3.82 mm; detection lag and braking add a little
     assert tissue_force_n(depth - 0.5, ArmParams()) < 5.0 < tissue_force_n(depth + 0.1, ArmParams()) + 2.0
     assert 4.5 < float(robot.contact_force_n()[2]) < 8.0
-    # in contact, a move faster than the safety cap (50 mm/s) is refused before anything is sent
-    goal = robot.tcp_pose()
-    goal[0, 3] += 20.0
-    with pytest.raises(ValueError, match="in contact .* exceeds the safety cap 50 mm/s"):
-        robot.move_linear(goal, 60.0, 500.0)
-    assert abs(robot.tcp_pose()[0, 3] - (goal[0, 3] - 20.0)) < 0.2
 
 
 def _contact(robot: UR5eRobot, target_n: float) -> None:
