@@ -527,9 +527,9 @@ class UR5eRobot:
 
     def _check_motion(self, speed_mm_s: float, accel_mm_s2: float) -> None:
         s = self.settings
-        if not (0 < speed_mm_s <= min(s.max_speed_mm_s, SAFETY_CAPS.max_free_speed_mm_s)):
-            raise ValueError(f"speed {speed_mm_s} mm/s outside (0, {min(s.max_speed_mm_s, SAFETY_CAPS.max_free_speed_mm_s):g}]")
-
+        top = min(s.max_speed_mm_s, SAFETY_CAPS.max_free_speed_mm_s)
+        if not (0 < speed_mm_s <= top):
+            raise ValueError(f"speed {speed_mm_s} mm/s outside (0, {top:g}]")
         if not (0 < accel_mm_s2 <= s.max_accel_mm_s2):
             raise ValueError(f"acceleration {accel_mm_s2} mm/s^2 outside (0, {s.max_accel_mm_s2}]")
 

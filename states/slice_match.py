@@ -34,8 +34,7 @@ from liverfsm.vision.omia import OmiaMatcher, resample_mask
 from liverfsm.vision.segment import make_segmenter
 from liverfsm.vision.slice import ct_axial_slice_mask, ct_plane_mask, label_extent_mm
 from liverfsm.vision.sweep_match import SweepMatch, sweep_offset
-
-IVC_LABEL = 1  # of the HV annotation (liverfsm.vision.volume.HEPATIC_VEIN_LABELS: IVC, RHV, MHV, LHV)
+from liverfsm.vision.volume import IVC_LABEL
 
 
 class SliceMatchParams(StateParams):

@@ -33,8 +33,9 @@ def next_loopback() -> str:
 
 
 @pytest.fixture(autouse=True)
-def hard_timeout() -> Iterator[None]:
-    faulthandler.dump_traceback_later(HARD_TIMEOUT_S, exit=True)
+def hard_timeout(request: pytest.FixtureRequest) -> Iterator[None]:
+    """Every test that talks to a process ends within a hard limit (a module may set its own ``HARD_TIMEOUT_S``)."""
+    faulthandler.dump_traceback_later(getattr(request.module, "HARD_TIMEOUT_S", HARD_TIMEOUT_S), exit=True)
     try:
         yield
     finally:

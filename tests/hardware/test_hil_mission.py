@@ -10,11 +10,9 @@ mission's own.
 
 from __future__ import annotations
 
-import faulthandler
 import json
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +32,7 @@ SIM_MISSION = REPO / "missions" / "liver_followup.yaml"
 SEED = 0
 PROFILE = "bench"
 RUN_TIMEOUT_S = 540.0  # the mission subprocess (about 3-4 min on two busy cores)
-HARD_TIMEOUT_S = 660.0  # the whole test, phantom and fake controller included
+HARD_TIMEOUT_S = 660.0  # the whole test, phantom and fake controller included (read by conftest's hard_timeout)
 
 # Faster only where it does not change what the probe sees: free-space and air moves, the descent to the
 # body, fewer sweep frames, fewer targets and a shorter imaging range. The speeds, settling and force band
@@ -55,16 +53,6 @@ FAST: list[str] = [
     "states.SafeRetract.params.speed_mm_s=40",
 ]
 N_TARGETS = 2  # of the phantom's default targets
-
-
-@pytest.fixture(autouse=True)
-def hard_timeout() -> Iterator[None]:
-    """This module's longer hard limit (conftest's 90 s is for single driver calls)."""
-    faulthandler.dump_traceback_later(HARD_TIMEOUT_S, exit=True)
-    try:
-        yield
-    finally:
-        faulthandler.cancel_dump_traceback_later()
 
 
 def _sections(path: Path) -> dict:

@@ -170,7 +170,7 @@ def test_force_watchdog_stops_the_arm_within_a_control_cycle(fresh) -> None:
         stops = [e for e in fake.events(record.trip_mono - 1.0) if e["kind"] == "stop_received" and e["t"] >= record.trip_mono]
         assert stops, f"the controller never saw the watchdog's stop: {record}"
         # cycles from the one whose state tripped the watchdog to the one that processed the stop
-        tripping_cycle = round(record.trip_timestamp * 500.0) - 1
+        tripping_cycle = round(record.trip_timestamp / DT) - 1
         cycles.append(stops[0]["detail"]["tick"] - tripping_cycle)
         reactions.append(stops[0]["t"] - record.trip_mono)
         time.sleep(0.05)
