@@ -216,6 +216,7 @@ def variants() -> dict[str, RegistrationSettings]:
         "best_centroid_init": best.model_copy(update={"global_search": False, "yaw_starts_deg": [0.0]}),
         "best_one_yaw": best.model_copy(update={"yaw_starts_deg": [0.0], "refine_starts": 1}),
         "best_forward_only": best.model_copy(update={"symmetric": False}),
+        "best_cap4_2000": best.model_copy(update={"robust_mm": 4.0, "max_points": 2000}),
         # intensity alternatives: smoothed masks, mean squares, a (4, 2, 1) pyramid, linear interpolation
         "intensity_ms_pyramid": RegistrationSettings(
             method="intensity", image="smoothed", smoothing_sigma_mm=2.0, metric="mean_squares", sampling="random",
