@@ -43,6 +43,11 @@ class SliceMatchParams(StateParams):
     min_gain: float = Field(
         0.02, ge=0, le=1, description="sweep mode: keep g_hat_x unless the best offset scores this much above offset 0 (flat curves carry no information)"
     )
+    min_gain_per_mm: float = Field(
+        0.005, ge=0, le=1,
+        description="sweep mode: and this much per mm of the offset (an offset of d mm must score 0.005 d above offset 0: "
+        "measured, a real d-mm error gains 0.005-0.012 per mm, the drift of a flat curve towards the search's far end 0.001-0.003)",
+    )
     share_mm: float = Field(
         1.0, ge=0, le=10, description="sweep mode: a target whose g_hat_x lies this close to an earlier sweep's centre reuses its offset"
     )
@@ -65,18 +70,21 @@ class TargetEstimate(BaseModel):
     offsets_mm: list[float] = Field(default_factory=list, description="sweep mode: the candidate offsets scored")
 
 
-def accept_offset(match: SweepMatch, min_gain: float) -> bool:
+def accept_offset(match: SweepMatch, min_gain: float, min_gain_per_mm: float = 0.0) -> bool:
     """Trust the sweep's offset only if it clearly beats no offset and is not at the search's edge.
 
     Far from the hepatic veins the CT planes barely change along x: the score curve is flat
-    and its maximum is noise, often at the edge. Keeping the registration's estimate there is
-    better than moving to a random offset.
+    and its maximum is noise, often at the edge, or a slow drift towards one end. Keeping the
+    registration's estimate there is better than moving to a random offset. The evidence asked
+    for grows with the offset: a good registration is rarely far off, and a real error of d mm
+    raises the score roughly in proportion to d.
     """
     scores = np.asarray(match.scores)
     zero = int(np.argmin(np.abs(np.asarray(match.offsets_mm))))
     best = int(np.argmax(scores))
     at_edge = best in (0, len(scores) - 1)
-    return not at_edge and float(scores[best] - scores[zero]) >= min_gain
+    needed = max(min_gain, min_gain_per_mm * abs(match.best_offset_mm))
+    return not at_edge and float(scores[best] - scores[zero]) >= needed
 
 
 class SliceMatch(State):
@@ -131,7 +139,7 @@ class SliceMatch(State):
                 match = matches[key]
                 scores, offsets = match.scores, match.offsets_mm
                 covered = self._annotated(p, ivc_s, T, np.asarray(xs), p_branch)
-                r_x = g_hat[0] - (match.best_offset_mm if covered and accept_offset(match, p.min_gain) else 0.0)
+                r_x = g_hat[0] - (match.best_offset_mm if covered and accept_offset(match, p.min_gain, p.min_gain_per_mm) else 0.0)
             else:
                 scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
                 r_x, offsets = xs[int(np.argmax(scores))], []
