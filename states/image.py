@@ -40,6 +40,9 @@ class TargetResult(BaseModel):
     error_mm: float | None = None
     plane_error_mm: float | None = Field(None, description="|r_x - p_x|")
     registration_error_mm: float | None = Field(None, description="|g_hat - p| (the registration alone)")
+    registration_error_probe_mm: float | None = Field(
+        None, description="|g_hat - p as the calibrated probe sees it|: without the probe's calibration error, which imaging cancels"
+    )
     best_plane_distance_mm: float | None = None
     found: bool | None = Field(None, description=f"an image plane within {FOUND_WITHIN_MM} mm of the target, target in view")
 
@@ -103,6 +106,10 @@ class Image(State):
                 result.error_mm = float(np.linalg.norm(r - truth_mm))
                 result.plane_error_mm = float(abs(r[0] - truth_mm[0]))
                 result.registration_error_mm = float(np.linalg.norm(np.asarray(est.g_hat_mm) - truth_mm))
+                seen_by_probe = getattr(truth, "seen_by_probe", None)
+                if seen_by_probe is not None:
+                    seen = seen_by_probe(truth_mm[None])[0]
+                    result.registration_error_probe_mm = float(np.linalg.norm(np.asarray(est.g_hat_mm) - seen))
                 result.best_plane_distance_mm = best_d
                 result.found = found
             results.append(result)

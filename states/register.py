@@ -14,13 +14,15 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
+import SimpleITK as sitk
 from pydantic import Field
 
 from liverfsm.context import Context
-from liverfsm.geometry import apply
+from liverfsm.geometry import apply, centroid_mm
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.recording import liver_recording
-from liverfsm.vision.register import RegistrationResult, best_settings, paper_settings, register
+from liverfsm.vision.metrics import OverlapMetrics
+from liverfsm.vision.register import RegistrationResult, RegistrationSettings, best_settings, overlap_under, paper_settings, register
 from liverfsm.vision.volume import hv_volume_from_labels
 
 # Patient supine with the feet towards +x: CT L -> base +y, P -> base -z, S -> base -x.
@@ -64,7 +66,7 @@ class Register(State):
             f"registration ({result.method}): Dice {result.before.dice:.2f} -> {result.after.dice:.2f}, "
             f"quality {result.quality:.2f}, {result.wall_time_s:.1f} s"
         )
-        report_registration(ctx, result, result.method)
+        report_registration(ctx, result, result.method, at_truth=_overlap_at_truth(ctx, hv, settings))
         targets = np.asarray(ctx.get("targets"), dtype=float) if "targets" in ctx else None
         rec.registration(result, hv, np.asarray(p.R_base_from_ct), targets, getattr(ctx.resources, "truth", None))
         if result.quality < p.min_quality:
@@ -74,7 +76,17 @@ class Register(State):
         return "done"
 
 
-def report_registration(ctx: Context, result: Any, method: str, **extra: float) -> None:
+def _overlap_at_truth(ctx: Context, hv: sitk.Image, settings: RegistrationSettings) -> OverlapMetrics | None:
+    """On the twin: the overlap under the mapping the probe's images really obey (the Dice ceiling)."""
+    truth = getattr(ctx.resources, "truth", None)
+    if truth is None or not hasattr(truth, "T_seen_from_true"):
+        return None
+    h_us = ctx.get("h_us")
+    T_seen = truth.T_seen_from_true(centroid_mm(h_us)) @ truth.T_base_from_ct
+    return overlap_under(h_us, hv, T_seen, settings)
+
+
+def report_registration(ctx: Context, result: Any, method: str, at_truth: OverlapMetrics | None = None, **extra: float) -> None:
     """summary.json's ``registration``: the paper's before/after overlap, and on the sim the TRE.
 
     ``result`` is any registration result with ``before``, ``after``, ``quality``,
@@ -90,15 +102,25 @@ def report_registration(ctx: Context, result: Any, method: str, **extra: float) 
         "start_yaw_deg": result.start_yaw_deg,
         **extra,
     }
+    if at_truth is not None:
+        section["at_truth"] = at_truth.model_dump()
     truth = getattr(ctx.resources, "truth", None)
     if truth is not None and "targets" in ctx:
         targets = np.asarray(ctx.get("targets"), dtype=float)
-        errors = np.linalg.norm(apply(result.T(), targets) - truth.ct_to_base(targets), axis=1)
-        section["tre_mm"] = {
-            "median": float(np.median(errors)),
-            "p90": float(np.percentile(errors, 90)),
-            "max": float(errors.max()),
-            "per_target": errors.tolist(),
-        }
+        estimates = apply(result.T(), targets)
+        true_mm = truth.ct_to_base(targets)
+        section["tre_mm"] = _error_stats(np.linalg.norm(estimates - true_mm, axis=1))
+        seen_by_probe = getattr(truth, "seen_by_probe", None)
+        if seen_by_probe is not None:  # the registration's own error: the probe's calibration error left out
+            section["tre_probe_mm"] = _error_stats(np.linalg.norm(estimates - seen_by_probe(true_mm), axis=1))
     if ctx.recorder is not None:
         ctx.recorder.set_section("registration", section)
+
+
+def _error_stats(errors: np.ndarray) -> dict[str, Any]:
+    return {
+        "median": float(np.median(errors)),
+        "p90": float(np.percentile(errors, 90)),
+        "max": float(errors.max()),
+        "per_target": errors.tolist(),
+    }

@@ -327,10 +327,10 @@ def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs
     T_fp_true, T_fc_true = draw_calibration_truth(
         profile.calibration, T_fp_cal, T_fc_cal, np.random.default_rng([seed, _STREAM_CALIBRATION])
     )
-    world = SimWorld(phantom, T_base_from_phantom, T_fp_true, T_fc_true, settings.table_z_mm)
-    clock = VirtualClock()
     # the commanded TCP is the calibrated tip: T_true_from_cmd = inv(T_flange_from_probe_true) @ T_flange_from_probe_cal
     T_true_from_cmd = invert(T_fp_true) @ T_fp_cal
+    world = SimWorld(phantom, T_base_from_phantom, T_fp_true, T_fc_true, settings.table_z_mm, T_true_from_cmd)
+    clock = VirtualClock()
     arm = SimArm(
         world,
         profile.arm,

@@ -6,14 +6,14 @@ Only the simulator and the evaluation read a :class:`SimWorld`; the pipeline nev
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import SimpleITK as sitk
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from liverfsm.drivers.sim.phantom import Phantom
-from liverfsm.geometry import apply, image_T_physical_from_index, invert, make_T, matrix_from_rotvec, rot_z
+from liverfsm.geometry import apply, image_T_physical_from_index, invert, make_T, matrix_from_rotvec, probe_down_pose, rot_z
 
 
 Range = tuple[float, float]
@@ -86,6 +86,8 @@ class SimWorld:
     T_flange_from_probe: np.ndarray
     T_flange_from_camera: np.ndarray
     table_z_mm: float = 0.0
+    T_true_from_cmd: np.ndarray = field(default_factory=lambda: np.eye(4))
+    """The probe's tool-calibration error: the commanded (calibrated) TCP seen from the true tip."""
 
     def __post_init__(self) -> None:
         self._T_phantom_from_base = invert(self.T_base_from_phantom)
@@ -98,6 +100,24 @@ class SimWorld:
     def ct_to_base(self, points_ct: np.ndarray) -> np.ndarray:
         """CT physical points (LPS mm, (3,) or (n, 3)) to the base frame."""
         return apply(self.T_base_from_ct, points_ct)
+
+    def seen_by_probe(self, points_base: np.ndarray) -> np.ndarray:
+        """Where the calibrated probe, pointing down on the skin above each point, images it (base mm).
+
+        The tool error moves everything the probe sees by T_cmd @ T_true_from_cmd @ T_cmd^-1.
+        A registration to the probe's images absorbs it and imaging with the same probe
+        cancels it, so an estimate's distance from this is the registration's own error
+        (its distance from the true point adds the calibration error).
+        """
+        pts = np.atleast_2d(np.asarray(points_base, dtype=float))
+        return np.array([apply(self.T_seen_from_true(p), p) for p in pts])
+
+    def T_seen_from_true(self, at_base: np.ndarray) -> np.ndarray:
+        """Base-frame points to where the calibrated probe, pointing down on the skin above ``at_base``, images them."""
+        x, y, z = (float(v) for v in np.asarray(at_base, dtype=float).reshape(3))
+        skin = float(self.surface_z_mm(x, y))
+        T_cmd = probe_down_pose(np.array([x, y, skin if np.isfinite(skin) else z]))
+        return T_cmd @ self.T_true_from_cmd @ invert(T_cmd)
 
     def base_to_ct(self, points_base: np.ndarray) -> np.ndarray:
         return apply(invert(self.T_base_from_ct), points_base)

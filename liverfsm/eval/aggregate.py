@@ -38,6 +38,8 @@ class SuccessSummary(BaseModel):
     headline: dict[str, Spread] = Field(description="eps (mm, as text) -> success in percent over trials")
     tre_median_mm: float | None
     tre_p90_mm: float | None
+    tre_probe_median_mm: float | None = Field(None, description="TRE against where the calibrated probe sees the target")
+    tre_probe_p90_mm: float | None = None
     plane_error_median_mm: float | None = Field(description="|r_x - p_x| after slice matching")
     plane_error_p90_mm: float | None
     plane_errors_mm: list[float] = Field(default_factory=list, description="pooled, for the plots")
@@ -50,8 +52,11 @@ class RegistrationSummary(BaseModel):
     trials_ok: int
     before: dict[str, Spread]
     after: dict[str, Spread]
+    at_truth: dict[str, Spread] = Field(default_factory=dict, description="overlap under the true mapping (the twin's ceiling)")
     tre_median_mm: float | None
     tre_p90_mm: float | None
+    tre_probe_median_mm: float | None = None
+    tre_probe_p90_mm: float | None = None
 
 
 class SegmentationSummary(BaseModel):
@@ -133,6 +138,7 @@ def _success(method: str, trials: list[TrialResult]) -> SuccessSummary:
         k = eps.index(e)
         headline[f"{e:g}"] = spread([100.0 * c for c in curves[:, k].tolist()])
     tre = [s.registration_error_mm for r in rows for s in r.targets]
+    tre_probe = [s.registration_error_probe_mm for r in rows for s in r.targets]
     plane = [s.plane_error_mm for r in rows for s in r.targets]
     return SuccessSummary(
         method=method,
@@ -145,6 +151,8 @@ def _success(method: str, trials: list[TrialResult]) -> SuccessSummary:
         headline=headline,
         tre_median_mm=_pct(tre, 50),  # type: ignore[arg-type]
         tre_p90_mm=_pct(tre, 90),  # type: ignore[arg-type]
+        tre_probe_median_mm=_pct(tre_probe, 50),  # type: ignore[arg-type]
+        tre_probe_p90_mm=_pct(tre_probe, 90),  # type: ignore[arg-type]
         plane_error_median_mm=_pct(plane, 50),  # type: ignore[arg-type]
         plane_error_p90_mm=_pct(plane, 90),  # type: ignore[arg-type]
         plane_errors_mm=finite(plane),
@@ -156,14 +164,18 @@ def _registration(variant: str, trials: list[TrialResult]) -> RegistrationSummar
     rows = [t.registration[variant] for t in trials if variant in t.registration]
     keys = ("precision", "recall", "dice")
     tre = [e for r in rows for e in r.tre_per_target_mm]
+    tre_probe = [e for r in rows for e in r.tre_probe_per_target_mm]
     return RegistrationSummary(
         variant=variant,
         trials=len(rows),
         trials_ok=sum(r.ok for r in rows),
         before={k: spread([r.before[k] if r.before else None for r in rows]) for k in keys},
         after={k: spread([r.after[k] if r.after else None for r in rows]) for k in keys},
+        at_truth={k: spread([r.at_truth[k] if r.at_truth else None for r in rows]) for k in keys},
         tre_median_mm=_pct(tre, 50),
         tre_p90_mm=_pct(tre, 90),
+        tre_probe_median_mm=_pct(tre_probe, 50),
+        tre_probe_p90_mm=_pct(tre_probe, 90),
     )
 
 

@@ -33,14 +33,16 @@ def headline_table(results: EvalResults) -> str:
     """Success at eps = 1/3/5/9 mm (mean over trials), TRE and plane error: one row per method."""
     eps = [f"{e:g}" for e in HEADLINE_EPS_MM]
     lines = [
-        "| method | " + " | ".join(f"±{e} mm" for e in eps) + " | TRE median / p90 (mm) | plane error median / p90 (mm) |",
-        "|---|" + "---|" * len(eps) + "---|---|",
-        "| paper's own figures, " + "physical phantom | " + " | ".join(f"{paper.SUCCESS_AVG[float(e)]:.1f}%" for e in eps) + " | n/a | n/a |",
+        "| method | " + " | ".join(f"±{e} mm" for e in eps)
+        + " | registration error, probe's frame: median / p90 (mm) | TRE incl. calibration error: median / p90 (mm) | plane error median / p90 (mm) |",
+        "|---|" + "---|" * len(eps) + "---|---|---|",
+        "| paper's own figures, " + "physical phantom | " + " | ".join(f"{paper.SUCCESS_AVG[float(e)]:.1f}%" for e in eps) + " | n/a | n/a | n/a |",
     ]
     for name, s in results.targets.items():
         lines.append(
             f"| {name} | " + " | ".join(_pct(s.headline.get(e)) for e in eps)
-            + f" | {_f(s.tre_median_mm)} / {_f(s.tre_p90_mm)} | {_f(s.plane_error_median_mm)} / {_f(s.plane_error_p90_mm)} |"
+            + f" | {_f(s.tre_probe_median_mm)} / {_f(s.tre_probe_p90_mm)} | {_f(s.tre_median_mm)} / {_f(s.tre_p90_mm)}"
+            + f" | {_f(s.plane_error_median_mm)} / {_f(s.plane_error_p90_mm)} |"
         )
     return "\n".join(lines)
 
@@ -71,17 +73,23 @@ def _success_tables(results: EvalResults) -> list[str]:
 def _registration_table(results: EvalResults) -> list[str]:
     keys = ("precision", "recall", "dice")
     out = [
-        "| registration | trials ok | 3D precision before -> after | 3D recall before -> after | 3D Dice before -> after | TRE median / p90 (mm) |",
-        "|---|---|---|---|---|---|",
+        "| registration | trials ok | 3D precision before -> after | 3D recall before -> after | 3D Dice before -> after "
+        "| registration error, probe's frame: median / p90 (mm) | TRE incl. calibration error: median / p90 (mm) |",
+        "|---|---|---|---|---|---|---|",
         f"| paper's own figures, physical phantom | 10 / 10 | "
         + " | ".join(f"{paper.REGISTRATION_BEFORE[k]:.2f} -> {paper.REGISTRATION_AFTER[k]:.2f}" for k in keys)
-        + " | n/a |",
+        + " | n/a | n/a |",
     ]
     for v, r in results.registration.items():
         out.append(
             f"| {REGISTRATION_LABEL.get(v, v)} | {r.trials_ok} / {r.trials} | "
             + " | ".join(f"{_f(r.before[k].mean)} -> {_f(r.after[k].mean)}" for k in keys)
-            + f" | {_f(r.tre_median_mm)} / {_f(r.tre_p90_mm)} |"
+            + f" | {_f(r.tre_probe_median_mm)} / {_f(r.tre_probe_p90_mm)} | {_f(r.tre_median_mm)} / {_f(r.tre_p90_mm)} |"
+        )
+    ceiling = next((r.at_truth for r in results.registration.values() if r.at_truth and r.at_truth["dice"].n), None)
+    if ceiling is not None:
+        out.append(
+            "| the true mapping (the twin's ceiling) | | " + " | ".join(f"{_f(ceiling[k].mean)}" for k in keys) + " | 0 | calibration error |"
         )
     return out
 
@@ -168,7 +176,14 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         *_registration_table(results),
         "",
         "Before: H' (H_US moved by the centroid translation, with the table-orientation prior) against H_CT; "
-        "after: under the registration (surface: the ICP's start and result). TRE: |T_base_from_ct(g) - p| at the grid targets, pooled.",
+        "after: under the registration (surface: the ICP's start and result). Errors at the grid targets, pooled: "
+        "the TRE is |T_base_from_ct(g) - p| against the target's true position p; the registration error in the probe's frame is "
+        "against where the calibrated probe, on the skin above the target, images it. The difference is the probe's "
+        "tool-calibration error (`bench`: 1 mm per axis and 0.5 degrees): every image the probe takes carries it, the "
+        "registration absorbs it and imaging with the same probe cancels it, so no registration can remove it from the TRE and "
+        "the probe-frame error is what decides whether a target is imaged. The true mapping's row is the overlap under the mapping "
+        "the probe's images really obey: what a perfect rigid registration would score, below 1 because the probe compresses the "
+        "tissue and segmentation is imperfect (a registration can edge past it by fitting those).",
         "",
         "## Segmentation (per-frame means over the acquired frames of each trial)",
         "",
@@ -257,7 +272,7 @@ def write_plots(results: EvalResults, out: Path) -> list[str]:
             axes[0].set_title("target-plane error")
             axes[1].boxplot([results.targets[n].tre_mm for n in names], tick_labels=names, showfliers=False)
             axes[1].set_ylabel("|g_hat - p| (mm)")
-            axes[1].set_title("TRE at the targets")
+            axes[1].set_title("TRE at the targets (incl. calibration error)")
             for a in axes:
                 a.tick_params(axis="x", labelrotation=20)
                 a.grid(alpha=0.3)

@@ -49,7 +49,7 @@ IMAGE_MOTION = ["states.Image.params.motion={lift_mm: 60}"]
 # 900 s of mission time, and a loaded machine takes the paper's registration past 180 s of wall
 # time. An evaluation whose numbers depended on the machine's load would not be one.
 TIMEOUTS = [f"states.{name}.timeout_s={s}" for name, s in (("Register", 3600), ("SliceMatch", 14400), ("Image", 14400))]
-EVAL_VERSION = 2  # bump when a change here alters the numbers: cached trials of another version rerun
+EVAL_VERSION = 3  # bump when a change here alters the numbers: cached trials of another version rerun
 
 
 def stop_after(state: str, continue_at: str) -> list[str]:
@@ -99,11 +99,15 @@ class RegistrationScores(BaseModel):
     method: str | None = None
     before: dict[str, float] | None = None
     after: dict[str, float] | None = None
+    at_truth: dict[str, float] | None = Field(None, description="overlap under the mapping the probe's images obey: the ceiling")
     quality: float | None = None
     attempts: int | None = None
     tre_median_mm: float | None = None
     tre_p90_mm: float | None = None
     tre_per_target_mm: list[float] = Field(default_factory=list)
+    tre_probe_median_mm: float | None = Field(None, description="TRE against where the calibrated probe sees the targets")
+    tre_probe_p90_mm: float | None = None
+    tre_probe_per_target_mm: list[float] = Field(default_factory=list)
     wall_s: float = 0.0
 
 
@@ -113,6 +117,7 @@ class TargetScore(BaseModel):
     inside: bool = False
     plane_error_mm: float | None = Field(None, description="|r_x - p_x|")
     registration_error_mm: float | None = Field(None, description="|g_hat - p|: the TRE at the target")
+    registration_error_probe_mm: float | None = Field(None, description="|g_hat - p as the calibrated probe sees it|")
     error_mm: float | None = Field(None, description="|r - p|")
 
 
@@ -253,6 +258,7 @@ def _missed(method: str, n: int) -> TargetScores:
 def _registration_scores(variant: str, summary: dict[str, Any], ok: bool) -> RegistrationScores:
     reg = summary.get("registration") or {}
     tre = reg.get("tre_mm") or {}
+    tre_probe = reg.get("tre_probe_mm") or {}
     keys = ("precision", "recall", "dice")
     return RegistrationScores(
         variant=variant,
@@ -260,11 +266,15 @@ def _registration_scores(variant: str, summary: dict[str, Any], ok: bool) -> Reg
         method=reg.get("method"),
         before={k: float(reg["before"][k]) for k in keys} if "before" in reg else None,
         after={k: float(reg["after"][k]) for k in keys} if "after" in reg else None,
+        at_truth={k: float(reg["at_truth"][k]) for k in keys} if "at_truth" in reg else None,
         quality=reg.get("quality"),
         attempts=reg.get("attempt"),
         tre_median_mm=tre.get("median"),
         tre_p90_mm=tre.get("p90"),
         tre_per_target_mm=list(tre.get("per_target", [])),
+        tre_probe_median_mm=tre_probe.get("median"),
+        tre_probe_p90_mm=tre_probe.get("p90"),
+        tre_probe_per_target_mm=list(tre_probe.get("per_target", [])),
         wall_s=float(summary.get("wall_s") or 0.0),
     )
 
@@ -288,6 +298,7 @@ def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool
                 inside=inside,
                 plane_error_mm=t.get("plane_error_mm"),
                 registration_error_mm=t.get("registration_error_mm"),
+                registration_error_probe_mm=t.get("registration_error_probe_mm"),
                 error_mm=t.get("error_mm"),
             )
         )

@@ -149,6 +149,21 @@ def test_the_pipeline_sees_calibrated_geometry_the_world_sees_the_truth():
     np.testing.assert_allclose(ideal.robot.arm.true_probe_pose(), ideal.robot.tcp_pose(), atol=1e-9)
 
 
+def test_seen_by_probe_is_where_the_calibrated_probe_images_a_point():
+    """A point 60 mm below the probe: the pipeline places it at T_reported @ inv(T_true) @ p."""
+    rig, _ = build(seed=2, phantom=COARSE)
+    f = scripted_scan(rig, n_frames=1)[0]
+    T_true = rig.robot.arm.true_probe_pose()
+    p = apply(T_true, np.array([0.0, 0.0, 60.0]))  # probe frame: z is depth
+    placed = apply(f.T_base_from_probe @ invert(T_true), p)
+    seen = rig.world.seen_by_probe(p[None])[0]
+    assert np.linalg.norm(placed - p) > 0.5  # bench: the tool error moves what the probe sees
+    assert np.linalg.norm(seen - placed) < 0.3  # repeatability (0.1 mm) and the pressed depth's lever
+    np.testing.assert_allclose(apply(rig.world.T_seen_from_true(p), p), seen)
+    ideal, _ = build(seed=2, profile="ideal", phantom=COARSE)
+    np.testing.assert_allclose(ideal.world.seen_by_probe(p[None])[0], p, atol=1e-9)
+
+
 def test_truth_maps_ct_to_base_and_finds_labels():
     rig, _ = build(seed=0)
     w = rig.world
