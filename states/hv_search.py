@@ -27,6 +27,9 @@ class HVSearchParams(StateParams):
     step_mm: float = Field(10.0, gt=0, le=50, description="spacing of the waypoints")
     extent_lr_mm: float = Field(30.0, ge=0, le=100, description="half-width of the search, left-right (paper: 30 mm)")
     extent_is_mm: float = Field(50.0, ge=0, le=100, description="half-length of the search, inferior-superior (paper: 50 mm)")
+    is_lines_lr_mm: list[float] = Field(
+        [0.0], min_length=1, description="line pattern: left-right offsets of the inferior-superior line(s) (the authors': one, at 0)"
+    )
     area_threshold_px: int = Field(520, gt=0, description="epsilon_0: HV area that counts as found (paper 4000 px at 0.18 mm pixels)")
     segmenter: Literal["unet", "classical"] = Field("unet", description="branching-point model or the classical baseline")
     motion: MotionParams = Field(default_factory=MotionParams)
@@ -39,12 +42,20 @@ class HVHit(BaseModel):
     waypoints_tried: int
 
 
-def search_offsets(pattern: str, step: float, lr: float, is_: float) -> np.ndarray:
-    """(dx, dy) offsets in mm, starting at (0, 0): x inferior-superior, y left-right."""
+def search_offsets(pattern: str, step: float, lr: float, is_: float, is_lines_lr: tuple[float, ...] = (0.0,)) -> np.ndarray:
+    """(dx, dy) offsets in mm: x inferior-superior, y left-right.
+
+    ``line`` starts at (0, 0) (unless it has no left-right line and no inferior-superior line
+    through 0), goes left-right, then inferior-superior along each line of ``is_lines_lr``,
+    nearest rows first. The image is about 80 mm wide, so lines 35 mm either side of the
+    first reach a confluence 40-75 mm to the side that the authors' single line misses.
+    """
     ys = np.arange(-lr, lr + 1e-9, step) if lr > 0 else np.zeros(1)
     xs = np.arange(-is_, is_ + 1e-9, step) if is_ > 0 else np.zeros(1)
     if pattern == "line":
-        pts = [(0.0, 0.0)] + [(0.0, y) for y in sorted(ys, key=abs) if y != 0] + [(x, 0.0) for x in sorted(xs, key=abs) if x != 0]
+        pts = [(0.0, 0.0)] if lr > 0 or 0.0 in is_lines_lr else []
+        pts += [(0.0, y) for y in sorted(ys, key=abs) if y != 0]
+        pts += [(x, y) for x in sorted(xs, key=abs) for y in is_lines_lr if (x, y) not in pts]
     elif pattern == "grid":
         pts = sorted(((x, y) for x in xs for y in ys), key=lambda p: (np.hypot(*p), p))
     else:  # spiral: square rings outwards, clipped to the extents
@@ -77,7 +88,7 @@ class HVSearch(State):
         rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "branch")
         p0 = np.asarray(ctx.get("contact").p0_mm)
-        offsets = search_offsets(p.pattern, p.step_mm, p.extent_lr_mm, p.extent_is_mm)
+        offsets = search_offsets(p.pattern, p.step_mm, p.extent_lr_mm, p.extent_is_mm, tuple(p.is_lines_lr_mm))
         for i, (dx, dy) in enumerate(offsets):
             move_on_body(rig, p0[0] + dx, p0[1] + dy, p.motion)
             frame = settled_frame(rig, p.motion)

@@ -80,3 +80,24 @@ def test_yawed_placement_reaches_success(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert np.median([t["plane_error_mm"] for t in summary["targets"]]) <= 1.5
+
+
+def test_search_offsets_authors_line_and_the_wide_lines() -> None:
+    from liverfsm.states.hv_search import search_offsets
+
+    authors = search_offsets("line", 10.0, 30.0, 50.0)
+    assert len(authors) == 1 + 6 + 10 and authors[0].tolist() == [0.0, 0.0]
+    assert set(np.unique(authors[7:, 1])) == {0.0}  # one inferior-superior line, through the contact point
+    wide = search_offsets("line", 10.0, 0.0, 50.0, (-35.0, 35.0))
+    assert len(wide) == 22 and set(np.unique(wide[:, 1])) == {-35.0, 35.0}
+    assert np.all(np.diff(np.abs(wide[:, 0])) >= 0)  # nearest rows first
+
+
+@pytest.mark.slow
+def test_a_confluence_off_the_authors_line_is_found_by_the_wide_search(tmp_path: Path) -> None:
+    """Seed 9's confluence lies 40 mm to the side of the contact point: HVSearch misses, HVSearchWide finds it."""
+    stop = ["--set", "states.Centralize.on.centred=Hold", "--set", "states.Hold={plugin: wait, params: {seconds: 0}, on: {done: Done, failed: Acquire}}"]
+    proc, summary, _ = run(tmp_path / "run", "--seed", "9", "--no-record", *stop)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    outcomes = {s["name"]: s["outcome"] for s in summary["states"]}
+    assert outcomes["HVSearch"] == "not_found" and outcomes["HVSearchWide"] == "found" and outcomes["Centralize"] == "centred"
