@@ -112,7 +112,9 @@ def report_registration(ctx: Context, result: Any, method: str, at_truth: Overla
         section["tre_mm"] = _error_stats(np.linalg.norm(estimates - true_mm, axis=1))
         seen_by_probe = getattr(truth, "seen_by_probe", None)
         if seen_by_probe is not None:  # the registration's own error: the probe's calibration error left out
-            section["tre_probe_mm"] = _error_stats(np.linalg.norm(estimates - seen_by_probe(true_mm), axis=1))
+            seen = seen_by_probe(true_mm)
+            section["tre_probe_mm"] = _error_stats(np.linalg.norm(estimates - seen, axis=1))
+            section["calibration_error_mm"] = _error_stats(np.linalg.norm(seen - true_mm, axis=1))  # the TRE of a perfect registration
     if ctx.recorder is not None:
         ctx.recorder.set_section("registration", section)
 

@@ -57,6 +57,8 @@ class RegistrationSummary(BaseModel):
     tre_p90_mm: float | None
     tre_probe_median_mm: float | None = None
     tre_probe_p90_mm: float | None = None
+    calibration_error_median_mm: float | None = Field(None, description="the TRE of the true mapping: the probe's calibration error")
+    calibration_error_p90_mm: float | None = None
 
 
 class SegmentationSummary(BaseModel):
@@ -165,6 +167,7 @@ def _registration(variant: str, trials: list[TrialResult]) -> RegistrationSummar
     keys = ("precision", "recall", "dice")
     tre = [e for r in rows for e in r.tre_per_target_mm]
     tre_probe = [e for r in rows for e in r.tre_probe_per_target_mm]
+    calibration = [e for r in rows for e in r.calibration_error_per_target_mm]
     return RegistrationSummary(
         variant=variant,
         trials=len(rows),
@@ -176,6 +179,8 @@ def _registration(variant: str, trials: list[TrialResult]) -> RegistrationSummar
         tre_p90_mm=_pct(tre, 90),
         tre_probe_median_mm=_pct(tre_probe, 50),
         tre_probe_p90_mm=_pct(tre_probe, 90),
+        calibration_error_median_mm=_pct(calibration, 50),
+        calibration_error_p90_mm=_pct(calibration, 90),
     )
 
 

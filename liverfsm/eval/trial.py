@@ -49,7 +49,7 @@ IMAGE_MOTION = ["states.Image.params.motion={lift_mm: 60}"]
 # 900 s of mission time, and a loaded machine takes the paper's registration past 180 s of wall
 # time. An evaluation whose numbers depended on the machine's load would not be one.
 TIMEOUTS = [f"states.{name}.timeout_s={s}" for name, s in (("Register", 3600), ("SliceMatch", 14400), ("Image", 14400))]
-EVAL_VERSION = 3  # bump when a change here alters the numbers: cached trials of another version rerun
+EVAL_VERSION = 4  # bump when a change here alters the numbers: cached trials of another version rerun
 
 
 def stop_after(state: str, continue_at: str) -> list[str]:
@@ -108,6 +108,7 @@ class RegistrationScores(BaseModel):
     tre_probe_median_mm: float | None = Field(None, description="TRE against where the calibrated probe sees the targets")
     tre_probe_p90_mm: float | None = None
     tre_probe_per_target_mm: list[float] = Field(default_factory=list)
+    calibration_error_per_target_mm: list[float] = Field(default_factory=list, description="the TRE a perfect registration would have")
     wall_s: float = 0.0
 
 
@@ -275,6 +276,7 @@ def _registration_scores(variant: str, summary: dict[str, Any], ok: bool) -> Reg
         tre_probe_median_mm=tre_probe.get("median"),
         tre_probe_p90_mm=tre_probe.get("p90"),
         tre_probe_per_target_mm=list(tre_probe.get("per_target", [])),
+        calibration_error_per_target_mm=list((reg.get("calibration_error_mm") or {}).get("per_target", [])),
         wall_s=float(summary.get("wall_s") or 0.0),
     )
 

@@ -53,6 +53,7 @@ def test_results_structure_and_a_known_good_case(tiny: tuple[EvalConfig, Path]) 
     # ideal: no calibration error, so the probe's frame is the true one; the true mapping's Dice is the ceiling
     reg = trial["registration"]["best"]
     np.testing.assert_allclose(reg["tre_probe_per_target_mm"], reg["tre_per_target_mm"], atol=0.05)
+    assert max(reg["calibration_error_per_target_mm"]) < 1e-6
     assert 0.4 < doc["registration"]["best"]["at_truth"]["dice"]["mean"] < 1.0
     assert doc["registration"]["best"]["after"]["dice"]["mean"] > 0.8 * doc["registration"]["best"]["at_truth"]["dice"]["mean"]
     # segmentation: the truth masks were taken at the acquired frames' poses, so a working model scores well
