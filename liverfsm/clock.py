@@ -42,9 +42,10 @@ class WallClock:
 class VirtualClock:
     """Time that advances only when the simulator says so (thread-safe)."""
 
-    def __init__(self, start_s: float = 0.0) -> None:
+    def __init__(self, start_s: float = 0.0, count_computation: bool = True) -> None:
         self._t = float(start_s)
         self._lock = threading.Lock()
+        self.count_computation = count_computation
 
     def now(self) -> float:
         with self._lock:
@@ -61,6 +62,11 @@ class VirtualClock:
             self.advance(seconds)
 
     def account(self, seconds: float) -> None:
-        """Computation (a registration) takes the patient's time too: advance by it."""
-        if seconds > 0:
+        """Computation (a registration) takes the patient's time too: advance by it.
+
+        Off (``count_computation=False``) the simulated run no longer depends on how fast the
+        machine computed: the force sensor drifts with mission time, so a clock advanced by
+        wall time renders other frames on a loaded machine.
+        """
+        if seconds > 0 and self.count_computation:
             self.advance(seconds)

@@ -59,6 +59,10 @@ class SimSettings(BaseModel):
     table_z_mm: float = Field(0.0, description="table top height in the base frame")
     probe_frame_rate_hz: float = Field(20.0, gt=0, le=200, description="rate the probe delivers frames at")
     probe_max_wait_s: float = Field(5.0, gt=0, description="longest a probe read waits for a new frame")
+    count_computation: bool = Field(
+        True, description="advance the mission clock by computations' wall time (a registration: the patient waits); "
+        "false makes a run independent of the machine's speed (the evaluation)",
+    )
     camera_frame_time_s: float = Field(1.0 / 30.0, ge=0, description="mission time one camera capture takes")
     placement: PlacementRanges | None = Field(None, description="override the profile's placement ranges")
     calibration_error: CalibrationError | None = Field(None, description="override the profile's tool errors")
@@ -330,7 +334,7 @@ def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs
     # the commanded TCP is the calibrated tip: T_true_from_cmd = inv(T_flange_from_probe_true) @ T_flange_from_probe_cal
     T_true_from_cmd = invert(T_fp_true) @ T_fp_cal
     world = SimWorld(phantom, T_base_from_phantom, T_fp_true, T_fc_true, settings.table_z_mm, T_true_from_cmd)
-    clock = VirtualClock()
+    clock = VirtualClock(count_computation=settings.count_computation)
     arm = SimArm(
         world,
         profile.arm,

@@ -14,7 +14,7 @@ from liverfsm.eval import paper
 from liverfsm.eval.aggregate import EvalResults, Spread
 from liverfsm.eval.methods import METHODS
 from liverfsm.eval.success import HEADLINE_EPS_MM
-from liverfsm.eval.trial import IMAGE_MOTION, TIMEOUTS
+from liverfsm.eval.trial import DETERMINISTIC, IMAGE_MOTION, TIMEOUTS
 
 REGISTRATION_LABEL = {"best": "best (default, no_slice_match)", "paper": "paper", "surface": "surface"}
 
@@ -215,7 +215,9 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         "masks of its frames) when the segmentation experiment is on.",
         f"- Overrides on every run: `{' '.join(TIMEOUTS)}` (the mission's limits are sized for its 6 default targets, and "
         f"count wall time too, which a loaded machine must not change) and `{' '.join(IMAGE_MOTION)}` (Image's 20 mm lift "
-        "between grid columns runs into the body's crown and trips the 35 N limit).",
+        "between grid columns runs into the body's crown and trips the 35 N limit), and "
+        f"`{' '.join(DETERMINISTIC)}` (Register's wall time would advance the sim's clock and, through the force sensor's "
+        "drift, change the frames after it with the machine's load; mission time counts motion and frames only).",
         "- `paper`: Register `method=paper, min_quality=0` (the authors had no quality gate); SliceMatch `mode=single, "
         "reference=axial, score=omia, max_shift_mm=null`. `no_slice_match` and `surface`: SliceMatch with one waypoint "
         "at g_hat (r = g_hat). `surface`: `states.Register.plugin=surface_register`.",

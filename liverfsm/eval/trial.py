@@ -49,7 +49,11 @@ IMAGE_MOTION = ["states.Image.params.motion={lift_mm: 60}"]
 # 900 s of mission time, and a loaded machine takes the paper's registration past 180 s of wall
 # time. An evaluation whose numbers depended on the machine's load would not be one.
 TIMEOUTS = [f"states.{name}.timeout_s={s}" for name, s in (("Register", 3600), ("SliceMatch", 14400), ("Image", 14400))]
-EVAL_VERSION = 4  # bump when a change here alters the numbers: cached trials of another version rerun
+# Register's wall time would advance the sim's clock (the patient waits for it), and the force
+# sensor drifts with that clock: the frames after it, and so the numbers, would depend on the
+# machine's load. The evaluation keeps mission time to motion and frames; wall time is reported.
+DETERMINISTIC = ["drivers.count_computation=false"]
+EVAL_VERSION = 5  # bump when a change here alters the numbers: cached trials of another version rerun
 
 
 def stop_after(state: str, continue_at: str) -> list[str]:
@@ -159,7 +163,7 @@ def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
-    mission = load_mission(spec.mission, [*TIMEOUTS, *spec.overrides, *overrides])
+    mission = load_mission(spec.mission, [*TIMEOUTS, *DETERMINISTIC, *spec.overrides, *overrides])
     options = RunOptions(seed=spec.seed, profile=spec.profile, run_dir=folder)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the segmenter fallback, once per state

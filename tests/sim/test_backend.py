@@ -75,6 +75,18 @@ def test_profiles_order_the_difficulty():
         sim_profile("easy")  # type: ignore[arg-type]
 
 
+def test_computation_time_counts_on_the_mission_clock_unless_switched_off():
+    """The evaluation switches it off: a registration's wall time must not change the frames after it."""
+    counted, _ = build(seed=1, phantom=COARSE)
+    t0 = counted.clock.now()
+    counted.clock.account(12.5)
+    assert counted.clock.now() == pytest.approx(t0 + 12.5)
+    fixed, _ = build(seed=1, phantom=COARSE, count_computation=False)
+    t0 = fixed.clock.now()
+    fixed.clock.account(12.5)
+    assert fixed.clock.now() == t0
+
+
 def test_settings_are_strict_and_overrides_apply():
     s = SimSettings(faults=["force_spike@Contact", {"kind": "no_body"}], arm={"force_noise_n": 0.0})
     assert [f.kind for f in s.faults] == ["force_spike", "no_body"] and s.faults[0].state == "Contact"
