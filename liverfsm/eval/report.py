@@ -83,13 +83,13 @@ def _registration_table(results: EvalResults) -> list[str]:
     for v, r in results.registration.items():
         out.append(
             f"| {REGISTRATION_LABEL.get(v, v)} | {r.trials_ok} / {r.trials} | "
-            + " | ".join(f"{_f(r.before[k].mean)} -> {_f(r.after[k].mean)}" for k in keys)
+            + " | ".join(f"{_f(r.before[k].mean, '{:.3f}')} -> {_f(r.after[k].mean, '{:.3f}')}" for k in keys)
             + f" | {_f(r.tre_probe_median_mm)} / {_f(r.tre_probe_p90_mm)} | {_f(r.tre_median_mm)} / {_f(r.tre_p90_mm)} |"
         )
     true = next((r for r in results.registration.values() if r.at_truth and r.at_truth["dice"].n), None)
     if true is not None:
         out.append(
-            "| the true mapping (the twin's ceiling) | | " + " | ".join(f"{_f(true.at_truth[k].mean)}" for k in keys)
+            "| the true mapping (the twin's ceiling) | | " + " | ".join(f"{_f(true.at_truth[k].mean, '{:.3f}')}" for k in keys)
             + f" | 0 | {_f(true.calibration_error_median_mm)} / {_f(true.calibration_error_p90_mm)} (the calibration error) |"
         )
     return out
