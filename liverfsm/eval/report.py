@@ -143,6 +143,16 @@ def _calibration_note(results: EvalResults) -> list[str]:
     return out
 
 
+def _probe_error(profile: str) -> str:
+    """The profile's probe-calibration error, in words."""
+    from liverfsm.drivers.sim.profiles import PROFILE_NAMES, sim_profile
+
+    if profile not in PROFILE_NAMES:
+        return "unknown"
+    c = sim_profile(profile).calibration  # type: ignore[arg-type]
+    return f"{c.probe_offset_mm:g} mm per axis and {c.probe_tilt_deg:g} degrees"
+
+
 def write_report(results: EvalResults, path: Path, plots: list[str], command: str | None = None) -> Path:
     """Write the report to ``path``; ``plots`` are file names beside it; ``command`` regenerates it."""
     cfg = results.config
@@ -180,7 +190,7 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         "after: under the registration (surface: the ICP's start and result). Errors at the grid targets, pooled: "
         "the TRE is |T_base_from_ct(g) - p| against the target's true position p; the registration error in the probe's frame is "
         "against where the calibrated probe, on the skin above the target, images it. The difference is the probe's "
-        "tool-calibration error (`bench`: 1 mm per axis and 0.5 degrees): every image the probe takes carries it, the "
+        f"tool-calibration error (`{results.profile}`: {_probe_error(results.profile)}): every image the probe takes carries it, the "
         "registration absorbs it and imaging with the same probe cancels it, so no registration can remove it from the TRE and "
         "the probe-frame error is what decides whether a target is imaged. The true mapping's row is the overlap under the mapping "
         "the probe's images really obey: what a perfect rigid registration would score, below 1 because the probe compresses the "
