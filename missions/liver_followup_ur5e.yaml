@@ -46,6 +46,14 @@ states:
   HVSearch:
     plugin: hv_search
     timeout_s: 300
+    on: {found: Centralize, not_found: HVSearchWide}
+
+  # the authors' one inferior-superior line misses a confluence more than ~40 mm to the side of
+  # the contact point (eval seed 9: 40 mm); two more lines 35 mm either side reach 75 mm
+  HVSearchWide:
+    plugin: hv_search
+    timeout_s: 400
+    params: {extent_lr_mm: 0, is_lines_lr_mm: [-35, 35]}
     on: {found: Centralize, not_found: SafeRetract}
 
   Centralize:
