@@ -70,7 +70,7 @@ class TargetEstimate(BaseModel):
     offsets_mm: list[float] = Field(default_factory=list, description="sweep mode: the candidate offsets scored")
 
 
-def accept_offset(match: SweepMatch, min_gain: float, min_gain_per_mm: float = 0.0) -> bool:
+def accept_offset(match: SweepMatch, min_gain: float, min_gain_per_mm: float) -> bool:
     """Trust the sweep's offset only if it clearly beats no offset and is not at the search's edge.
 
     Far from the hepatic veins the CT planes barely change along x: the score curve is flat

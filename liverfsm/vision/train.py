@@ -162,15 +162,20 @@ def _progress_bar(epoch: int, epochs: int, done: int, total: int, loss: float) -
 def train(
     model: ModelName,
     dataset_dir: str | Path,
-    epochs: int = 30,
+    epochs: int | None = None,
     out_dir: str | Path = "logs/weights",
-    seed: int = 0,
+    seed: int | None = None,
     params: TrainParams | None = None,
     command: str | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train one model on ``dataset_dir``; write ``<model>.pt`` (state_dict) and ``<model>.json``."""
-    p = (params or TrainParams(model=model)).model_copy(update={"model": model, "epochs": epochs, "seed": seed})
+    """Train one model on ``dataset_dir``; write ``<model>.pt`` (state_dict) and ``<model>.json``.
+
+    ``epochs`` and ``seed`` override ``params`` when given; otherwise its values (defaults
+    :class:`TrainParams`'s) stand.
+    """
+    given = {k: v for k, v in (("epochs", epochs), ("seed", seed)) if v is not None}
+    p = (params or TrainParams(model=model)).model_copy(update={"model": model, **given})
     torch.set_num_threads(p.threads)
     torch.manual_seed(p.seed)
     torch.use_deterministic_algorithms(True, warn_only=True)

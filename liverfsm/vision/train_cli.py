@@ -11,8 +11,12 @@ import argparse
 import shlex
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from liverfsm.vision.dataset import MANIFEST_NAME, collect, default_training_params
+
+if TYPE_CHECKING:
+    from liverfsm.vision.train import TrainParams
 
 DEFAULT_DATA = Path("data/segmentation")
 DEFAULT_OUT = Path("logs/weights")
@@ -25,14 +29,21 @@ def ensure_dataset(data: Path, progress: bool = True) -> None:
     collect(data, default_training_params(), progress=progress)
 
 
+def train_params(args: argparse.Namespace) -> "TrainParams":
+    """The training parameters of a command line: options not given keep TrainParams' defaults."""
+    from liverfsm.vision.train import TrainParams
+
+    given = {k: getattr(args, k) for k in ("epochs", "seed", "threads", "max_minutes") if getattr(args, k) is not None}
+    return TrainParams(model=args.model, init_weights=args.init, **given)
+
+
 def run(args: argparse.Namespace) -> int:
-    from liverfsm.vision.train import TrainParams, train
+    from liverfsm.vision.train import train
 
     data = Path(args.data)
     ensure_dataset(data)
     command = args.command_line or "liverfsm " + shlex.join(sys.argv[1:])
-    params = TrainParams(model=args.model, threads=args.threads, init_weights=args.init, max_minutes=args.max_minutes)
-    result = train(args.model, data, epochs=args.epochs, out_dir=args.out, seed=args.seed, params=params, command=command)
+    result = train(args.model, data, out_dir=args.out, params=train_params(args), command=command)
     m = result.val_metrics
     print(
         f"{args.model}: validation precision {m.precision:.3f} recall {m.recall:.3f} Dice {m.dice:.3f}; "
@@ -46,12 +57,12 @@ def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``train --model full|branch [--epochs N] [--data DIR] [--out DIR] [--seed N]``."""
     p = subparsers.add_parser("train", help="train an HV segmentation U-Net (full-vessel or branching-point)")
     p.add_argument("--model", choices=["full", "branch"], required=True)
-    p.add_argument("--epochs", type=int, default=40, help="at most this many epochs (early stopping may end sooner)")
+    p.add_argument("--epochs", type=int, default=None, help="at most this many epochs (early stopping may end sooner; default 40)")
     p.add_argument("--data", default=str(DEFAULT_DATA), help="dataset directory (collected if missing)")
     p.add_argument("--out", default=str(DEFAULT_OUT), help="where <model>.pt and <model>.json go")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch CPU threads (the machine is shared)")
-    p.add_argument("--max-minutes", type=float, default=60.0, help="wall-clock budget; stops after the epoch that crosses it")
+    p.add_argument("--seed", type=int, default=None, help="default 0")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (the machine is shared; default 2)")
+    p.add_argument("--max-minutes", type=float, default=None, help="wall-clock budget; stops after the epoch that crosses it (default 60)")
     p.add_argument("--init", default=None, help="start from these weights (.pt), e.g. the full model for --model branch")
     p.set_defaults(func=run, command_line="")
     return p

@@ -24,8 +24,8 @@ import SimpleITK as sitk
 from liverfsm.geometry import T_probe_from_image
 
 HEPATIC_VEIN_LABELS: tuple[int, ...] = (1, 2, 3, 4)
-IVC_LABEL = HEPATIC_VEIN_LABELS[0]
 """IVC, RHV, MHV, LHV. Label 5 (portal vein) is not a hepatic vein and is left out of H_CT."""
+IVC_LABEL = HEPATIC_VEIN_LABELS[0]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:

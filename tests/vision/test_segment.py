@@ -20,9 +20,9 @@ from liverfsm.vision.segment import (
 )
 
 # Floors for the shipped weights on a fresh phantom (seed 321, bench, an Acquire-like sweep).
-# Measured with the shipped weights: full Dice 0.883, branch Dice 0.914 (classical full 0.15).
-FULL_DICE_FLOOR = 0.85  # measured 0.883 (weights of 2026-12-12 03:45)
-BRANCH_DICE_FLOOR = 0.85  # measured 0.914
+# Measured with the weights of 2026-12-12 03:45: full Dice 0.883, branch Dice 0.914 (classical full 0.15).
+FULL_DICE_FLOOR = 0.85
+BRANCH_DICE_FLOOR = 0.85
 
 
 def speckle_frame(rng: np.random.Generator, discs: list[tuple[int, int, int]], rows: int = 300, cols: int = 160) -> tuple[np.ndarray, np.ndarray]:

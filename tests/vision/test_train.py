@@ -61,12 +61,14 @@ def test_one_epoch_loss_falls_and_weights_load(tiny_dataset: Path, tmp_path: Pat
 def test_train_cli_registers_its_arguments() -> None:
     import argparse
 
-    from liverfsm.vision.train_cli import register
+    from liverfsm.vision.train_cli import register, train_params
 
     parser = argparse.ArgumentParser()
     register(parser.add_subparsers(dest="command"))
     args = parser.parse_args(["train", "--model", "branch", "--epochs", "3", "--data", "d", "--out", "o", "--seed", "5"])
-    assert (args.model, args.epochs, args.data, args.out, args.seed, args.threads) == ("branch", 3, "d", "o", 5, 2)
+    assert (args.model, args.data, args.out) == ("branch", "d", "o")
+    p = train_params(args)  # given options override, the rest are TrainParams' defaults
+    assert (p.model, p.epochs, p.seed, p.threads, p.max_minutes, p.init_weights) == ("branch", 3, 5, 2, 60.0, None)
     with pytest.raises(SystemExit):
         parser.parse_args(["train", "--model", "liver"])
 
