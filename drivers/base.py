@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from liverfsm.backend import Resources
 from liverfsm.clock import Clock
 from liverfsm.drivers.safety import MAX_CONTACT_FORCE_N
 from liverfsm.fan import FanGeometry, frame_mask
@@ -186,8 +187,11 @@ class Calibration(BaseModel):
 
 
 @dataclass
-class Rig:
+class Rig(Resources):
     """Everything a liver state may touch: the drivers, the clock and the calibration.
+
+    The sim's and the bench's backend resources; a state gets it with ``ctx.require(Rig)`` and
+    declares ``requires = ("rig",)``.
 
     ``truth`` is the sim's oracle (None on hardware): only the evaluation and the summary's
     error fields may read it, never a state's decisions.

@@ -165,10 +165,11 @@ class HardwareBackend(Backend):
 
     Settings = HardwareSettings
     description = "UR5e (ur_rtde), RealSense D405 (pyrealsense2), probe video (OpenCV); wall clock"
+    provides = ("rig",)
 
     @classmethod
     def open(cls, settings: BaseModel, options: RunOptions, scope: CancelScope, watchdogs: Watchdogs) -> Resources:
         """The rig, with the hard safety monitors appended after the mission's (as the sim does)."""
         assert isinstance(settings, HardwareSettings)
         install_safety_monitors(watchdogs)
-        return make_hardware_rig(settings, scope, watchdogs)  # type: ignore[return-value]
+        return make_hardware_rig(settings, scope, watchdogs)

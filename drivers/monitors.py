@@ -24,10 +24,9 @@ class ForceLimitParams(MonitorParams):
     )
 
 
-class ForceLimit(Monitor):
+class ForceLimit(Monitor[ForceLimitParams]):
     """Trips when the zeroed contact force norm exceeds a limit on any control tick."""
 
-    Params = ForceLimitParams
     description = "contact force norm above max_force_n on any robot control tick"
 
     def __init__(self, name: str, params: ForceLimitParams) -> None:
@@ -64,10 +63,9 @@ class WorkspaceBoxParams(MonitorParams):
         return self
 
 
-class WorkspaceBox(Monitor):
+class WorkspaceBox(Monitor[WorkspaceBoxParams]):
     """Trips when the TCP leaves a box in the base frame (a wrong transform must not drive the arm away)."""
 
-    Params = WorkspaceBoxParams
     description = "TCP outside the box [min_mm, max_mm] in the base frame"
 
     def __init__(self, name: str, params: WorkspaceBoxParams) -> None:
@@ -98,10 +96,9 @@ class FrameStallParams(MonitorParams):
     max_age_s: float = Field(1.0, gt=0, description="longest time without a new probe frame (s)")
 
 
-class FrameStall(Monitor):
+class FrameStall(Monitor[FrameStallParams]):
     """Trips when the probe's newest frame is older than ``max_age_s`` (a frozen or lost feed)."""
 
-    Params = FrameStallParams
     description = "no new probe frame for more than max_age_s seconds"
 
     def check(self, sample: Any) -> Trip | None:
@@ -125,7 +122,7 @@ class BlackFramesParams(MonitorParams):
     frames: int = Field(10, ge=1, description="consecutive black frames that trip")
 
 
-class BlackFrames(Monitor):
+class BlackFrames(Monitor[BlackFramesParams]):
     """Trips after ``frames`` consecutive frames darker than ``min_mean_intensity`` (a dead feed).
 
     One dark frame is normal (the probe lifted off the body for a moment); a run of them
@@ -133,7 +130,6 @@ class BlackFrames(Monitor):
     (equal capture times) counts once.
     """
 
-    Params = BlackFramesParams
     description = "frames consecutive probe frames with mean intensity below min_mean_intensity"
 
     def __init__(self, name: str, params: BlackFramesParams) -> None:

@@ -30,7 +30,7 @@ class RunOptions(BaseModel):
 
 
 class Resources:
-    """What a backend hands the engine; subclass it or duck-type it."""
+    """What a backend hands the engine; subclass it (``ctx.require(Kind)`` checks the class)."""
 
     clock: Clock
 
@@ -56,6 +56,8 @@ class Backend(ABC):
     Settings: ClassVar[type[BaseModel]]
     description: ClassVar[str] = ""
     supports_faults: ClassVar[bool] = False  # whether ``--fault`` means anything to it
+    # what its resources offer the states, matched against each plugin's ``requires`` ("rig": a robot rig)
+    provides: ClassVar[tuple[str, ...]] = ()
 
     @classmethod
     def preflight(cls, settings: BaseModel, states: set[str]) -> list[tuple[tuple[Any, ...], str]]:

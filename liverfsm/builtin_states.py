@@ -13,15 +13,14 @@ class WaitParams(StateParams):
     outcome: str = Field("done", pattern=r"^(done|failed)$", description="what to report afterwards")
 
 
-class Wait(State):
+class Wait(State[WaitParams]):
     """Wait on the mission clock, in small steps that notice cancellation."""
 
-    Params = WaitParams
     outcomes = ("done", "failed")
     description = "wait a while (mission clock), then report an outcome"
 
     def run(self, ctx: Context) -> str:
-        p: WaitParams = self.params  # type: ignore[assignment]
+        p: WaitParams = self.params
         end = ctx.clock.now() + p.seconds
         while ctx.clock.now() < end:
             ctx.check()
@@ -35,14 +34,13 @@ class LogParams(StateParams):
     level: str = Field("INFO", pattern=r"^(DEBUG|INFO|WARN|ERROR)$")
 
 
-class Log(State):
+class Log(State[LogParams]):
     """Write a line to the run's event log and recording."""
 
-    Params = LogParams
     outcomes = ("done",)
     description = "log a message"
 
     def run(self, ctx: Context) -> str:
-        p: LogParams = self.params  # type: ignore[assignment]
+        p: LogParams = self.params
         ctx.log(p.message, level=p.level)
         return "done"

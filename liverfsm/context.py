@@ -12,7 +12,7 @@ import json
 import re
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable
+from typing import TYPE_CHECKING, Any, Iterable, TypeVar
 
 import numpy as np
 import SimpleITK as sitk
@@ -22,9 +22,11 @@ from liverfsm.cancel import CancelScope
 from liverfsm.clock import Clock
 
 if TYPE_CHECKING:
+    from liverfsm.backend import Resources
     from liverfsm.record import RunRecorder
 
 _MISSING = object()
+R = TypeVar("R", bound="Resources")
 
 
 class ContextError(KeyError):
@@ -42,7 +44,7 @@ class Context:
         clock: Clock,
         scope: CancelScope,
         recorder: "RunRecorder | None" = None,
-        resources: Any = None,
+        resources: "Resources | None" = None,
         values: dict[str, Any] | None = None,
     ) -> None:
         self.clock = clock
@@ -86,6 +88,16 @@ class Context:
     def check(self) -> None:
         """Raise Cancelled if the running state's time is up or it was stopped."""
         self.scope.check()
+
+    def require(self, kind: type[R]) -> R:
+        """The backend's resources as ``kind`` (``ctx.require(Rig)``); TypeError if they are not one.
+
+        A state that requires resources declares them (``requires = ("rig",)``), so the mission
+        check refuses it under a backend that does not provide them before anything runs.
+        """
+        if not isinstance(self.resources, kind):
+            raise TypeError(f"this state needs a {kind.__name__} from the mission's backend (drivers.backend), got {type(self.resources).__name__}")
+        return self.resources
 
     def log(self, message: str, level: str = "INFO") -> None:
         if self.recorder is not None:

@@ -15,11 +15,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from liverfsm.backend import NoSettings
+from liverfsm.backend import Backend, NoSettings
 from liverfsm.guard import Guard, GuardError
 from liverfsm.plugin import (
     Input,
-    Registry,
     RegistryError,
     State,
     backend_registry,
@@ -205,7 +204,7 @@ def check_document(doc: Document, base_dir: str = ".") -> LoadedMission:
 def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMission:
     problems: list[Problem] = []
     states: dict[str, ResolvedState] = {}
-    registry = state_registry()
+    registry = state_registry(base_dir)
     names = set(model.states)
 
     if model.initial not in names:
@@ -291,8 +290,10 @@ def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMiss
     if safe is not None and safe.approve:
         problems.append(doc.problem(("states", model.safe_state, "approve"), "the safe state never waits for approval"))
 
-    backend, backend_settings = _check_backend(doc, model, problems)
-    monitors = _check_monitors(doc, model, problems)
+    backend, backend_settings = _check_backend(doc, model, problems, base_dir)
+    if backend is not None:
+        problems.extend(_check_requires(doc, model, states, backend))
+    monitors = _check_monitors(doc, model, problems, base_dir)
     inputs = _check_inputs(doc, model, base_dir, problems)
 
     if not problems:
@@ -303,11 +304,11 @@ def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMiss
     return LoadedMission(doc, model, states, backend, backend_settings, monitors, inputs, base_dir)
 
 
-def _check_backend(doc: Document, model: Mission, problems: list[Problem]) -> tuple[Any, BaseModel]:
+def _check_backend(doc: Document, model: Mission, problems: list[Problem], base_dir: str) -> tuple[Any, BaseModel]:
     name = model.drivers.backend
     settings_raw = {k: v for k, v in (model.drivers.model_extra or {}).items()}
     try:
-        backend = backend_registry().get(name)
+        backend = backend_registry(base_dir).get(name)
     except RegistryError as exc:
         problems.append(doc.problem(("drivers", "backend"), str(exc)))
         return None, NoSettings()
@@ -321,8 +322,24 @@ def _check_backend(doc: Document, model: Mission, problems: list[Problem]) -> tu
     return backend, settings
 
 
-def _check_monitors(doc: Document, model: Mission, problems: list[Problem]) -> list[tuple[str, Any, BaseModel]]:
-    registry: Registry[Any] = monitor_registry()
+def _check_requires(doc: Document, model: Mission, states: dict[str, ResolvedState], backend: type[Backend]) -> list[Problem]:
+    """Each plugin's ``requires`` against what the backend provides (a rig state under ``backend: none``)."""
+    out = []
+    for name, rs in states.items():
+        for need in rs.plugin.requires if rs.plugin is not None else ():
+            if need not in backend.provides:
+                provided = ", ".join(backend.provides) or "nothing"
+                out.append(
+                    doc.problem(
+                        ("states", name, "plugin"),
+                        f"plugin {rs.spec.plugin!r} requires a {need!r}, which backend {model.drivers.backend!r} does not provide (it provides {provided})",
+                    )
+                )
+    return out
+
+
+def _check_monitors(doc: Document, model: Mission, problems: list[Problem], base_dir: str) -> list[tuple[str, Any, BaseModel]]:
+    registry = monitor_registry(base_dir)
     out = []
     seen: set[str] = set()
     for i, spec in enumerate(model.watchdogs):

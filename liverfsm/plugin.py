@@ -1,24 +1,33 @@
 """State plugins and the registries that find them.
 
-A state plugin is a class with a pydantic ``Params`` model, the outcomes it may return, the
-context keys it reads and writes, and ``run(ctx) -> outcome``. Plugins are found three ways:
-the engine's own built-ins, installed packages through an entry-point group, and
-``module:Class`` references to a user's own module. The same registry mechanism finds
-watchdog monitors, backends, mission inputs and CLI commands, so the engine imports nothing
-from ``states/`` or ``drivers/``.
+A state plugin is a class generic in its pydantic params model (``class Hover(State[HoverParams])``
+types ``self.params`` as ``HoverParams`` and sets ``Params``), with the outcomes it may return,
+the context keys it reads and writes, the resources it requires of the backend, and
+``run(ctx) -> outcome``. Plugins are found three ways: the engine's own built-ins, installed
+packages through an entry-point group, and ``module:Class`` references to a user's own module
+(importable, or a file or package in the mission file's folder). The same
+registry mechanism finds watchdog monitors, backends, mission inputs and CLI commands, so the
+engine imports nothing from ``states/`` or ``drivers/``. docs/writing-a-state.md shows a whole
+plugin.
 """
 
 from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import importlib.util
+import sys
+import typing
 from abc import ABC, abstractmethod
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict
 
 if TYPE_CHECKING:
+    from liverfsm.backend import Backend
     from liverfsm.context import Context
+    from liverfsm.watchdog import Monitor
 
 
 class StateParams(BaseModel):
@@ -27,30 +36,63 @@ class StateParams(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_default=True)
 
 
-class State(ABC):
-    """A unit of mission work. Subclasses declare ``Params``, ``outcomes``, ``reads``, ``writes``.
+P = TypeVar("P", bound=BaseModel)
 
-    ``run`` must do its moving and sensing through the drivers on the context, so that a
-    cancelled token stops it at its next driver call.
+
+def params_model_of(cls: type, generic_base: type) -> type[BaseModel] | None:
+    """The params model ``cls`` names in its own header (``class X(generic_base[XParams])``), if any."""
+    for base in cls.__dict__.get("__orig_bases__", ()):
+        origin = typing.get_origin(base)
+        if isinstance(origin, type) and issubclass(origin, generic_base):
+            args = typing.get_args(base)
+            if args and isinstance(args[0], type) and issubclass(args[0], BaseModel):
+                return args[0]
+    return None
+
+
+def bind_params_model(cls: type, generic_base: type) -> None:
+    """Set ``cls.Params`` from the class header's type argument; refuse a ``Params`` that differs."""
+    model = params_model_of(cls, generic_base)
+    if model is None:
+        return
+    own = cls.__dict__.get("Params")
+    if own is not None and own is not model:
+        raise TypeError(f"{cls.__qualname__}: Params = {own.__name__} but the class is {generic_base.__name__}[{model.__name__}]")
+    setattr(cls, "Params", model)
+
+
+class State(ABC, Generic[P]):
+    """A unit of mission work, generic in its params model ``P`` (``self.params: P``).
+
+    Subclasses name ``P`` in their header (which sets ``Params``) and declare ``outcomes``,
+    ``reads``, ``writes`` and ``requires`` (what the backend must provide: ``("rig",)`` for a
+    robot rig, which the mission check refuses under a backend without one). ``run`` must do
+    its moving and sensing through the drivers on the context, so that a cancelled token stops
+    it at its next driver call.
     """
 
     Params: ClassVar[type[BaseModel]] = StateParams
     outcomes: ClassVar[tuple[str, ...]] = ("done",)
     reads: ClassVar[tuple[str, ...]] = ()
     writes: ClassVar[tuple[str, ...]] = ()
+    requires: ClassVar[tuple[str, ...]] = ()
     description: ClassVar[str] = ""
 
-    def __init__(self, name: str, params: BaseModel) -> None:
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        bind_params_model(cls, State)
+
+    def __init__(self, name: str, params: P) -> None:
         self.name = name
-        self.params = params
+        self.params: P = params
 
     @classmethod
-    def preflight(cls, params: BaseModel, inputs: dict[str, Any]) -> list[str]:
+    def preflight(cls, params: P, inputs: dict[str, Any]) -> list[str]:
         """Checks that need more than the Params model (files, inputs); messages, empty if fine."""
         return []
 
     @classmethod
-    def min_timeout_s(cls, params: BaseModel) -> float:
+    def min_timeout_s(cls, params: P) -> float:
         """The shortest timeout this state may run under as the safe state (a full retract)."""
         return 0.0
 
@@ -100,11 +142,18 @@ class RegistryError(LookupError):
 
 
 class Registry(Generic[T]):
-    """Names -> classes from built-ins and an entry-point group, plus ``module:Class`` references."""
+    """Names -> classes from built-ins and an entry-point group, plus ``module:Class`` references.
 
-    def __init__(self, group: str, base: type | None = None, builtins: dict[str, str] | None = None) -> None:
+    With ``base_dir`` (the mission file's folder), a ``module:Class`` whose module is not
+    importable is loaded from a file or package of that name there.
+    """
+
+    def __init__(
+        self, group: str, base: type | None = None, builtins: dict[str, str] | None = None, base_dir: str | Path | None = None
+    ) -> None:
         self.group = group
         self.base = base
+        self.base_dir = Path(base_dir) if base_dir is not None else None
         self._builtins = dict(builtins or {})
         self._loaded: dict[str, T] = {}
 
@@ -117,7 +166,7 @@ class Registry(Generic[T]):
         if ref in self._loaded:
             return self._loaded[ref]
         target = self._resolve_target(ref)
-        obj = _import_object(target, ref)
+        obj = _import_object(target, ref, self.base_dir if ":" in ref else None)
         if self.base is not None and not (isinstance(obj, type) and issubclass(obj, self.base)):
             raise RegistryError(f"{ref!r} is not a {self.base.__name__} subclass")
         self._loaded[ref] = obj
@@ -155,7 +204,44 @@ def check_module_name(module_name: str) -> str | None:
     return None
 
 
-def _import_object(target: str, ref: str) -> Any:
+FROM_FOLDER = "__liverfsm_mission_folder__"  # marks a module loaded from a mission's folder
+
+
+def _load_from_folder(top: str, folder: Path) -> None:
+    """Load the top-level module ``top`` from ``folder`` (``top.py`` or ``top/__init__.py``) into
+    ``sys.modules``, so ``import_module`` finds it and its submodules.
+
+    Nothing happens if neither file exists, or if ``top`` is importable without the folder (an
+    installed or standard module is never shadowed). A module of that name loaded from another
+    mission's folder before is replaced, with its submodules. ``sys.path`` is left alone.
+    """
+    package, file = folder / top / "__init__.py", folder / f"{top}.py"
+    is_package = package.is_file()
+    if not is_package and not file.is_file():
+        return
+    path = (package if is_package else file).resolve()
+    loaded = sys.modules.get(top)
+    if loaded is not None:
+        if not hasattr(loaded, FROM_FOLDER) or getattr(loaded, FROM_FOLDER) == str(path):
+            return
+        for name in [n for n in sys.modules if n == top or n.startswith(top + ".")]:
+            del sys.modules[name]
+    elif importlib.util.find_spec(top) is not None:
+        return
+    spec = importlib.util.spec_from_file_location(top, path, submodule_search_locations=[str(path.parent)] if is_package else None)
+    if spec is None or spec.loader is None:
+        return
+    module = importlib.util.module_from_spec(spec)
+    setattr(module, FROM_FOLDER, str(path))
+    sys.modules[top] = module
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[top]
+        raise
+
+
+def _import_object(target: str, ref: str, base_dir: Path | None = None) -> Any:
     module_name, _, attr = target.partition(":")
     why = check_module_name(module_name.strip())
     if why is not None:
@@ -163,6 +249,8 @@ def _import_object(target: str, ref: str) -> Any:
     if attr and not all(part.isidentifier() and not part.startswith("_") for part in attr.split(".")):
         raise RegistryError(f"cannot import {ref!r}: {attr!r} is not a public dotted name")
     try:
+        if base_dir is not None:
+            _load_from_folder(module_name.split(".")[0], base_dir)
         module = importlib.import_module(module_name)
     except ImportError as exc:
         raise RegistryError(f"cannot import module {module_name!r} for {ref!r}: {' '.join(str(exc).split())[:200]}") from None
@@ -175,20 +263,20 @@ def _import_object(target: str, ref: str) -> Any:
     return obj
 
 
-def state_registry() -> Registry[type[State]]:
-    return Registry(STATE_GROUP, State, builtins={"wait": "liverfsm.builtin_states:Wait", "log": "liverfsm.builtin_states:Log"})
+def state_registry(base_dir: str | Path | None = None) -> Registry[type[State[Any]]]:
+    return Registry(STATE_GROUP, State, builtins={"wait": "liverfsm.builtin_states:Wait", "log": "liverfsm.builtin_states:Log"}, base_dir=base_dir)
 
 
-def monitor_registry() -> "Registry[Any]":
+def monitor_registry(base_dir: str | Path | None = None) -> "Registry[type[Monitor[Any]]]":
     from liverfsm.watchdog import Monitor
 
-    return Registry(MONITOR_GROUP, Monitor)
+    return Registry(MONITOR_GROUP, Monitor, base_dir=base_dir)
 
 
-def backend_registry() -> "Registry[Any]":
+def backend_registry(base_dir: str | Path | None = None) -> "Registry[type[Backend]]":
     from liverfsm.backend import Backend
 
-    return Registry(BACKEND_GROUP, Backend, builtins={"none": "liverfsm.backend:NoBackend"})
+    return Registry(BACKEND_GROUP, Backend, builtins={"none": "liverfsm.backend:NoBackend"}, base_dir=base_dir)
 
 
 def input_registry() -> Registry[type[Input]]:

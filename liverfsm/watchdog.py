@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import threading
 from abc import ABC, abstractmethod
-from typing import Any, Callable, ClassVar
+from typing import Any, Callable, ClassVar, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict
 
@@ -33,15 +33,25 @@ class MonitorParams(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
-class Monitor(ABC):
-    """One limit. Subclasses set ``Params`` and implement :meth:`check` (kept cheap: per tick)."""
+P = TypeVar("P", bound=BaseModel)
+
+
+class Monitor(ABC, Generic[P]):
+    """One limit, generic in its params model ``P`` (``class ForceLimit(Monitor[ForceLimitParams])``
+    sets ``Params``). Subclasses implement :meth:`check` (kept cheap: per tick)."""
 
     Params: ClassVar[type[BaseModel]] = MonitorParams
     description: ClassVar[str] = ""
 
-    def __init__(self, name: str, params: BaseModel) -> None:
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        from liverfsm.plugin import bind_params_model
+
+        bind_params_model(cls, Monitor)
+
+    def __init__(self, name: str, params: P) -> None:
         self.name = name
-        self.params = params
+        self.params: P = params
 
     @abstractmethod
     def check(self, sample: Any) -> Trip | None:
@@ -57,7 +67,7 @@ class Watchdogs:
 
     def __init__(
         self,
-        monitors: list[Monitor],
+        monitors: list[Monitor[Any]],
         scope: CancelScope,
         on_trip: Callable[[Trip], None] | None = None,
     ) -> None:

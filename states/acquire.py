@@ -16,9 +16,10 @@ import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.geometry import probe_down_pose
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, rig_of, settled_frame
+from liverfsm.states.motion import BodyMoves, MotionParams, settled_frame
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.segment import make_segmenter, segment_frame
 from liverfsm.vision.volume import stack_masks
@@ -50,18 +51,18 @@ class Acquisition(BaseModel):
     force_range_n: tuple[float, float]
 
 
-class Acquire(State):
+class Acquire(State[AcquireParams]):
     """Sweep through p_branch, segment each frame with the full-vessel model, stack into H_US."""
 
-    Params = AcquireParams
+    requires = ("rig",)
     outcomes = ("done", "too_few")
     reads = ("p_branch", "body_surface")
     writes = ("h_us", "acquired_slices", "acquisition", "acquired_frames")
     description = "sweep the HV and stack the masks into the 3D image H_US (Algorithm 3)"
 
     def run(self, ctx: Context) -> str:
-        p: AcquireParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: AcquireParams = self.params
+        rig = ctx.require(Rig)
         rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "full")
         centre = np.asarray(ctx.get("p_branch"), dtype=float)

@@ -35,17 +35,16 @@ class AutoLabelSummary(BaseModel):
     truth: OverlapMetrics | None = Field(None, description="sim only: pooled full-vessel overlap of the auto-labels with the twin's truth")
 
 
-class AutoLabel(State):
+class AutoLabel(State[AutoLabelStateParams]):
     """Label the grid dataset's frames from the registered CT; a confidence per frame."""
 
-    Params = AutoLabelStateParams
     outcomes = ("done",)
     reads = ("grid_dataset", "T_base_from_ct", "hv_label")
     writes = ("auto_labels",)
     description = "weak labels for the grid's frames from the registered CT's HV annotation"
 
     def run(self, ctx: Context) -> str:
-        p: AutoLabelStateParams = self.params  # type: ignore[assignment]
+        p: AutoLabelStateParams = self.params
         rec = liver_recording(ctx)
         folder = ctx.get("grid_dataset")
         T_base_from_ct = np.asarray(ctx.get("T_base_from_ct"), dtype=float)

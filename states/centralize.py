@@ -14,8 +14,9 @@ import numpy as np
 from pydantic import Field
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, column_direction, mask_centre_col, probe_position, rig_of, settled_frame
+from liverfsm.states.motion import BodyMoves, MotionParams, column_direction, mask_centre_col, probe_position, settled_frame
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.segment import largest_component, make_segmenter, segment_frame
 
@@ -30,18 +31,18 @@ class CentralizeParams(StateParams):
     motion: MotionParams = Field(default_factory=MotionParams)
 
 
-class Centralize(State):
+class Centralize(State[CentralizeParams]):
     """Feedback moves along the image's lateral axis until the HV mask is centred."""
 
-    Params = CentralizeParams
+    requires = ("rig",)
     outcomes = ("centred", "lost")
     reads = ("hv_hit", "body_surface")
     writes = ("p_branch",)
     description = "centre the branching point in the image (Algorithm 2, lines 12-20)"
 
     def run(self, ctx: Context) -> str:
-        p: CentralizeParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: CentralizeParams = self.params
+        rig = ctx.require(Rig)
         rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "branch")
         moves = BodyMoves(ctx, p.motion)

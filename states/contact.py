@@ -15,12 +15,12 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
-from liverfsm.drivers.base import RgbdFrame
+from liverfsm.drivers.base import RgbdFrame, Rig
 from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S
 from liverfsm.geometry import apply, probe_down_pose
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.body_surface import DEFAULT_CELL_MM, camera_surface
-from liverfsm.states.motion import ContactLost, PressParams, probe_position, rig_of, touch_down
+from liverfsm.states.motion import ContactLost, PressParams, probe_position, touch_down
 from liverfsm.states.recording import liver_recording
 
 HSV = tuple[int, int, int]
@@ -82,17 +82,17 @@ def contact_point(frame: RgbdFrame, mask: np.ndarray, window_px: int) -> tuple[n
     return apply(frame.T_base_from_camera, p_cam), (u, v)
 
 
-class Contact(State):
+class Contact(State[ContactParams]):
     """Camera view, body centroid, hover, descend until contact, press to the target force."""
 
-    Params = ContactParams
+    requires = ("rig",)
     outcomes = ("done", "no_body", "no_contact")
     writes = ("contact", "body_surface")
     description = "find the body with the camera and touch down at the target force"
 
     def run(self, ctx: Context) -> str:
-        p: ContactParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: ContactParams = self.params
+        rig = ctx.require(Rig)
         rec = liver_recording(ctx)
         robot = rig.robot
         fast = (p.approach_speed_mm_s, p.approach_accel_mm_s2)

@@ -19,8 +19,9 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, pressed, rig_of, settled_frame
+from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, pressed, settled_frame
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.dataset import grid_positions_xy
 from liverfsm.vision.rig_dataset import RigDatasetWriter
@@ -49,18 +50,18 @@ class GridScanSummary(BaseModel):
     stopped: str = ""
 
 
-class GridScan(State):
+class GridScan(State[GridScanParams]):
     """A frame at every grid node around p0, saved as a training dataset (frames, poses, forces, times)."""
 
-    Params = GridScanParams
+    requires = ("rig",)
     outcomes = ("done", "contact_lost")
     reads = ("contact",)
     writes = ("grid_dataset", "grid_scan")
     description = "collect training frames on a grid around the contact point (the paper's 50 x 50 grid)"
 
     def run(self, ctx: Context) -> str:
-        p: GridScanParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: GridScanParams = self.params
+        rig = ctx.require(Rig)
         rec = liver_recording(ctx)
         folder = Path(p.dataset_dir)
         if not folder.is_absolute():

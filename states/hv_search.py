@@ -14,8 +14,9 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, rig_of, settled_frame
+from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, settled_frame
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.segment import largest_component, make_segmenter, segment_frame
 
@@ -73,18 +74,18 @@ def search_offsets(pattern: str, step: float, lr: float, is_: float, is_lines_lr
     return np.asarray(pts, dtype=float)
 
 
-class HVSearch(State):
+class HVSearch(State[HVSearchParams]):
     """Waypoints around p0; the branching-point mask's largest component against epsilon_0."""
 
-    Params = HVSearchParams
+    requires = ("rig",)
     outcomes = ("found", "not_found")
     reads = ("contact", "body_surface")
     writes = ("hv_hit",)
     description = "find the hepatic-vein branching point near the contact point (Algorithm 2, lines 1-11)"
 
     def run(self, ctx: Context) -> str:
-        p: HVSearchParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: HVSearchParams = self.params
+        rig = ctx.require(Rig)
         rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "branch")
         p0 = np.asarray(ctx.get("contact").p0_mm)

@@ -18,10 +18,11 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.fan import FanGeometry
 from liverfsm.geometry import T_probe_from_image, apply, invert
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, rig_of, settled_frame, true_probe_pose
+from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, settled_frame, true_probe_pose
 from liverfsm.states.path_order import visit_order
 from liverfsm.states.recording import liver_recording
 
@@ -65,18 +66,18 @@ def plane_distance_mm(
     return abs(float(p[0])), bool(inside)
 
 
-class Image(State):
+class Image(State[ImageParams]):
     """Frames every step_mm over r_x +- eps, saved with poses; per-target results to the summary."""
 
-    Params = ImageParams
+    requires = ("rig",)
     outcomes = ("done",)
     reads = ("target_estimates", "body_surface", "ct_skin")
     writes = ("target_results",)
     description = "image each target over its scan range and report the results"
 
     def run(self, ctx: Context) -> str:
-        p: ImageParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: ImageParams = self.params
+        rig = ctx.require(Rig)
         rec = liver_recording(ctx)
         truth = rig.truth
         run_dir = ctx.recorder.run_dir if ctx.recorder is not None else None

@@ -73,13 +73,6 @@ class MotionParams(BaseModel):
     press: PressParams = Field(default_factory=PressParams, description="how to press to the force after touching down")
 
 
-def rig_of(ctx: Context) -> Rig:
-    rig = ctx.resources
-    if not isinstance(rig, Rig):
-        raise TypeError(f"this state needs a robot rig (drivers.backend sim or hardware), got {type(rig).__name__}")
-    return rig
-
-
 def probe_position(rig: Rig) -> np.ndarray:
     return rig.robot.tcp_pose()[:3, 3].copy()
 
@@ -155,7 +148,7 @@ class BodyMoves:
     """
 
     def __init__(self, ctx: Context, motion: MotionParams) -> None:
-        self.rig = rig_of(ctx)
+        self.rig = ctx.require(Rig)
         self.motion = motion
         self.surface = known_surface(ctx)
         self.log = transfer_log(ctx)

@@ -42,17 +42,16 @@ class RegisterParams(StateParams):
     surface_cell_mm: float = Field(DEFAULT_CELL_MM, gt=0.5, le=50, description="cell of that map (as Contact's, so they combine)")
 
 
-class Register(State):
+class Register(State[RegisterParams]):
     """Algorithm 4: resample and crop, centroid translation, rigid registration, composition."""
 
-    Params = RegisterParams
     outcomes = ("done", "poor_fit")
     reads = ("h_us", "hv_label", "ct")
     writes = ("T_base_from_ct", "registration", "ct_skin")
     description = "register H_US to the CT's HV annotation: T_base_from_ct (Algorithm 4)"
 
     def run(self, ctx: Context) -> str:
-        p: RegisterParams = self.params  # type: ignore[assignment]
+        p: RegisterParams = self.params
         rec = liver_recording(ctx)
         settings = best_settings() if p.method == "best" else paper_settings()
         if ctx.attempt > 1 and p.method == "best":

@@ -20,13 +20,13 @@ import math
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import Field
 
 from liverfsm.context import Context
 from liverfsm.drivers.safety import MAX_SPEED_IN_CONTACT_MM_S, WORKSPACE_MAX_MM, full_retract_s
 from liverfsm.plugin import State, StateParams
 from liverfsm.drivers.base import Rig
-from liverfsm.states.motion import known_surface, rig_of, true_probe_pose
+from liverfsm.states.motion import known_surface, true_probe_pose
 
 
 class SafeRetractParams(StateParams):
@@ -42,23 +42,23 @@ class ArmUnreachable(RuntimeError):
     """The safe state cannot reach the arm (lost link): nothing was retracted."""
 
 
-class SafeRetract(State):
+class SafeRetract(State[SafeRetractParams]):
     """Stop, unlock a protective stop, lift the probe off the body."""
 
-    Params = SafeRetractParams
+    requires = ("rig",)
     outcomes = ("done",)
     writes = ("retracted_to_mm",)
     description = "the safe state: stop and lift the probe off the body"
 
     @classmethod
-    def min_timeout_s(cls, params: BaseModel) -> float:
+    def min_timeout_s(cls, params: SafeRetractParams) -> float:
         """A full retract from the lowest capped height at the configured speed (drivers/safety.py)."""
-        p: SafeRetractParams = params  # type: ignore[assignment]
+        p: SafeRetractParams = params
         return full_retract_s(p.lift_mm, p.safe_z_mm, p.speed_mm_s, p.accel_mm_s2)
 
     def run(self, ctx: Context) -> str:
-        p: SafeRetractParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: SafeRetractParams = self.params
+        rig = ctx.require(Rig)
         robot = rig.robot
         robot.stop()
         status = robot.safety_status()

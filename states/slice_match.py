@@ -27,9 +27,10 @@ import numpy as np
 from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.geometry import apply, invert, probe_down_pose
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, rig_of, settled_frame
+from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, settled_frame
 from liverfsm.states.path_order import visit_order
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.omia import OmiaMatcher, resample_mask
@@ -89,18 +90,18 @@ def accept_offset(match: SweepMatch, min_gain: float, min_gain_per_mm: float) ->
     return not at_edge and float(scores[best] - scores[zero]) >= needed
 
 
-class SliceMatch(State):
+class SliceMatch(State[SliceMatchParams]):
     """Per target: sweep around g_hat_x, score each mask against the CT reference, keep the best x."""
 
-    Params = SliceMatchParams
+    requires = ("rig",)
     outcomes = ("done",)
     reads = ("T_base_from_ct", "hv_label", "targets", "p_branch", "body_surface", "ct_skin")
     writes = ("target_estimates",)
     description = "refine each target's x by OMIA slice matching (paper appendix)"
 
     def run(self, ctx: Context) -> str:
-        p: SliceMatchParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: SliceMatchParams = self.params
+        rig = ctx.require(Rig)
         rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "full")
         T = np.asarray(ctx.get("T_base_from_ct"), dtype=float)

@@ -22,12 +22,13 @@ from pydantic import BaseModel, Field
 from scipy.spatial import cKDTree
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S
 from liverfsm.geometry import apply, centroid_mm, invert, make_T, matrix_from_rotvec, probe_down_pose, rot_z
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.body_surface import DEFAULT_CELL_MM, SkinParams, body_points_mm, ct_skin_surface, skin_points_ct
 from liverfsm.states.contact import HSV, body_mask
-from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, rig_of
+from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams
 from liverfsm.states.register import SUPINE_FEET_PLUS_X, report_registration
 from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
 from liverfsm.vision.register import resample_crop
@@ -128,18 +129,18 @@ def hv_overlap(h_us: sitk.Image, hv_ct: sitk.Image, T_base_from_ct: np.ndarray) 
     return overlap_metrics(sitk.GetArrayViewFromImage(moved) > 0, sitk.GetArrayViewFromImage(ct_c) > 0)
 
 
-class SurfaceRegister(State):
+class SurfaceRegister(State[SurfaceRegisterParams]):
     """Camera point cloud of the body, ICP to the CT skin: T_base_from_ct without vessels."""
 
-    Params = SurfaceRegisterParams
+    requires = ("rig",)
     outcomes = ("done", "poor_fit")
     reads = ("ct", "h_us", "hv_label", "body_surface")
     writes = ("T_base_from_ct", "registration", "ct_skin")
     description = "register the RGB-D body surface to the CT skin (ICP): T_base_from_ct, no vessels"
 
     def run(self, ctx: Context) -> str:
-        p: SurfaceRegisterParams = self.params  # type: ignore[assignment]
-        rig = rig_of(ctx)
+        p: SurfaceRegisterParams = self.params
+        rig = ctx.require(Rig)
         robot = rig.robot
         fast = (p.speed_mm_s, p.accel_mm_s2)
         back = robot.tcp_pose()[:3, 3].copy()

@@ -509,6 +509,7 @@ class SimBackend(Backend):
 
     Settings: ClassVar[type[BaseModel]] = SimSettings
     supports_faults: ClassVar[bool] = True
+    provides: ClassVar[tuple[str, ...]] = ("rig",)
 
     @classmethod
     def preflight(cls, settings: BaseModel, states: set[str]) -> list[tuple[tuple[Any, ...], str]]:
@@ -535,4 +536,4 @@ class SimBackend(Backend):
         if updates:
             settings = SimSettings.model_validate({**settings.model_dump(), **updates})
         install_safety_monitors(watchdogs)
-        return make_sim_rig(settings, scope, watchdogs)  # type: ignore[return-value]
+        return make_sim_rig(settings, scope, watchdogs)

@@ -14,9 +14,9 @@ from typing import Any
 import numpy as np
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.geometry import invert
 from liverfsm.states.acquire import Acquire
-from liverfsm.states.motion import rig_of
 from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask
 
 BRANCH_RADIUS_MM = 25.0  # as the training data's branching-point masks (dataset.CollectParams)
@@ -52,7 +52,7 @@ class LabelledAcquire(Acquire):
     description = "Acquire, keeping the sim's truth masks of the kept frames (evaluation only)"
 
     def run(self, ctx: Context) -> str:
-        rig = rig_of(ctx)
+        rig = ctx.require(Rig)
         arm = getattr(rig.robot, "arm", None)
         if rig.truth is None or arm is None:
             return super().run(ctx)

@@ -8,16 +8,16 @@ import numpy as np
 from pydantic import Field
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import Rig
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.acquire import Acquire
-from liverfsm.states.motion import rig_of
 
 
 class ExplodingAcquire(Acquire):
     """Acquire's declarations, but it raises half a second into the sweep with the probe on the body."""
 
     def run(self, ctx: Context) -> str:
-        rig_of(ctx).robot.settle(0.5)
+        ctx.require(Rig).robot.settle(0.5)
         raise RuntimeError("injected plugin failure in Acquire")
 
 
