@@ -106,7 +106,9 @@ class SafetyStatus(BaseModel):
 class Robot(Protocol):
     """A TCP-level arm whose TCP is the probe tip (tool offset from the calibration)."""
 
-    clock: Clock
+    @property
+    def clock(self) -> Clock:
+        """The mission clock the arm's moves and settles run on."""
 
     def tcp_pose(self) -> np.ndarray:
         """T_base_from_tcp (4x4, mm) as measured now."""

@@ -21,9 +21,9 @@ from liverfsm.drivers.calibration import CalibrationError, load_calibration
 from liverfsm.drivers.hardware import HardwareSettings
 from liverfsm.drivers.sim.backend import SimRig, make_sim_rig
 from liverfsm.drivers.twin_sensors import TwinCameraSettings, TwinProbeSettings, TwinSpec, twin_spec_of
-from liverfsm.drivers.realsense import CameraError, RealSenseCamera
+from liverfsm.drivers.realsense import CameraError, RealSenseCamera, RealSenseSettings
 from liverfsm.drivers.ur5e import DASHBOARD_PORT, RobotConnectionError, probe_controller
-from liverfsm.drivers.video_probe import ProbeError, VideoProbe
+from liverfsm.drivers.video_probe import ProbeError, VideoProbe, VideoProbeSettings
 
 Check = Literal["reachable", "streaming", "calibrated"]
 
@@ -91,6 +91,7 @@ def check_robot(settings: HardwareSettings) -> list[DoctorLine]:
 
 def check_camera(settings: HardwareSettings) -> list[DoctorLine]:
     s = settings.camera
+    assert isinstance(s, RealSenseSettings), "a twin camera is checked by check_twin"
     cam = RealSenseCamera(s)
     name = f"recording {s.recording}" if s.recording else (f"serial {s.serial}" if s.serial else "any RealSense")
     try:
@@ -121,6 +122,7 @@ def check_camera(settings: HardwareSettings) -> list[DoctorLine]:
 
 def check_probe(settings: HardwareSettings) -> list[DoctorLine]:
     s = settings.probe
+    assert isinstance(s, VideoProbeSettings), "a twin probe is checked by check_twin"
     probe = VideoProbe(s.model_copy(update={"open_timeout_s": min(s.open_timeout_s, 3.0)}))
     try:
         probe.open()

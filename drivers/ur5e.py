@@ -43,6 +43,7 @@ import struct
 import threading
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -196,8 +197,8 @@ class _Deadline:
 
 @dataclass
 class _Link:
-    receive: object
-    control: object
+    receive: Any  # rtde_receive.RTDEReceiveInterface (ur_rtde ships no type information)
+    control: Any  # rtde_control.RTDEControlInterface
     calls: BoundedCaller  # every control-interface call runs here, bounded
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -63,7 +64,7 @@ class VideoProbe:
         self.watchdogs = watchdogs
         self.scope = scope
         self.crop = settings.crop if settings.crop is not None else self.calibration.us_crop
-        self._cap = None
+        self._cap: Any = None  # cv2.VideoCapture once open
         self._cond = threading.Condition()
         self._newest: UsFrame | None = None
         self._ended = False
@@ -153,7 +154,8 @@ class VideoProbe:
                 raise ProbeError(f"crop {self.crop} lies outside the {gray.shape[1]}x{gray.shape[0]} video")
             gray = gray[y : y + h, x : x + w]
         image = np.array(gray, dtype=np.uint8, order="C")
-        spacing = tuple(self.calibration.us_spacing_mm)
+        row_mm, col_mm = self.calibration.us_spacing_mm
+        spacing = (float(row_mm), float(col_mm))
         fan = self.calibration.us_fan
         if fan is not None:
             image[~frame_mask(fan, image.shape, spacing)] = 0

@@ -244,40 +244,57 @@ def _field_rows(model: type[BaseModel], prefix: str = "") -> list[str]:
     return rows
 
 
-def cmd_states(args: argparse.Namespace) -> int:
-    registry = state_registry()
-    for name in registry.names():
+def _plugins(refs: list[str]) -> tuple[list[tuple[str, type[Any]]], list[str]]:
+    """(name or reference, class) for ``refs`` (every registered plugin when empty), and what did not load.
+
+    A ``module:Class`` reference resolves as in a mission file kept in the current folder.
+    """
+    registry = state_registry(base_dir=Path.cwd())
+    found, failed = [], []
+    for name in refs or registry.names():
         try:
-            cls = registry.get(name)
+            found.append((name, registry.get(name)))
         except RegistryError as exc:
-            print(f"{name}: cannot load ({exc})")
-            continue
+            failed.append(f"{name}: cannot load ({exc})")
+    return found, failed
+
+
+def cmd_states(args: argparse.Namespace) -> int:
+    found, failed = _plugins(list(args.plugin or []))
+    for line in failed:
+        print(line, file=sys.stderr if args.plugin else sys.stdout)
+    for name, cls in found:
         print(f"{name}  ({cls.__module__}:{cls.__qualname__})")
         if cls.description or cls.__doc__:
             print(f"    {(cls.description or (cls.__doc__ or '').strip().splitlines()[0])}")
         print(f"    outcomes: {', '.join(cls.outcomes)}")
         if cls.reads or cls.writes:
             print(f"    reads: {', '.join(cls.reads) or '-'}; writes: {', '.join(cls.writes) or '-'}")
+        if cls.requires:
+            print(f"    requires: {', '.join(cls.requires)}")
         rows = _field_rows(cls.Params)
         print("    params:" + ("" if rows else " none"))
         for row in rows:
             print(row)
-    return 0
+    return EXIT_BAD_INPUT if args.plugin and failed else 0
 
 
-def mission_schema() -> dict[str, Any]:
-    """JSON Schema of a mission file, with each plugin's params under an if/then on ``plugin``."""
+def mission_schema(refs: Sequence[str] = ()) -> dict[str, Any]:
+    """JSON Schema of a mission file, with each plugin's params under an if/then on ``plugin``.
+
+    ``refs`` (``module:Class``) add the params of plugins that are not registered.
+    """
     schema = Mission.model_json_schema()
     defs = schema.setdefault("$defs", {})
-    registry = state_registry()
     rules = []
     names = []
-    for name in registry.names():
-        try:
-            cls = registry.get(name)
-        except RegistryError:
-            continue
-        names.append(name)
+    found, _ = _plugins([])
+    extra, failed = _plugins([r for r in refs if r not in {n for n, _ in found}])
+    if failed:
+        raise RegistryError("; ".join(failed))
+    for name, cls in found + extra:
+        if ":" not in name:
+            names.append(name)
         params = cls.Params.model_json_schema(ref_template="#/$defs/{model}")
         defs.update(params.pop("$defs", {}))
         rules.append({"if": {"properties": {"plugin": {"const": name}}, "required": ["plugin"]}, "then": {"properties": {"params": params}}})
@@ -292,7 +309,12 @@ def mission_schema() -> dict[str, Any]:
 
 
 def cmd_schema(args: argparse.Namespace) -> int:
-    print(json.dumps(mission_schema(), indent=2))
+    try:
+        schema = mission_schema(list(args.plugin or []))
+    except RegistryError as exc:
+        print(f"liverfsm schema: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    print(json.dumps(schema, indent=2))
     return 0
 
 
@@ -330,9 +352,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_graph)
 
     p = sub.add_parser("states", help="list state plugins with outcomes and params")
+    p.add_argument("plugin", nargs="*", help="only these: plugin names or module:Class (from the current folder too)")
     p.set_defaults(func=cmd_states)
 
     p = sub.add_parser("schema", help="print the JSON Schema of mission files")
+    p.add_argument("plugin", nargs="*", help="module:Class plugins to add to the registered ones (from the current folder too)")
     p.set_defaults(func=cmd_schema)
 
     add_review_parser(sub)

@@ -19,7 +19,7 @@ import time
 import traceback
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from transitions import Machine
@@ -84,9 +84,10 @@ class Attempt:
 
 
 class _Model:
-    """The object whose ``state`` transitions manages."""
+    """The object whose ``state`` transitions manages (it adds ``trigger``)."""
 
     state: str
+    trigger: Callable[[str], bool]
 
 
 class Engine:
@@ -307,8 +308,8 @@ class Engine:
             code = EXIT_SUCCESS if outcome == "success" else EXIT_FAILURE
             self.recorder.event("terminal", state=current, terminal=spec.terminal)
             # a failure names why: the abort, else the outcome that routed the run to its safe state
-            reason = self._abort.detail if self._abort else self._routed_to_safe if spec.terminal == "failure" else None
-            return self._finish(outcome, current, reason, code, wall0)
+            why = self._abort.detail if self._abort else self._routed_to_safe if spec.terminal == "failure" else None
+            return self._finish(outcome, current, why, code, wall0)
         is_safe = current == m.safe_state
         if self._safe_ran and not is_safe:  # validation forbids it; never move again after the safe state
             return self._finish("aborted", current, f"the safe state routed to {current}, which is not a terminal", EXIT_FAILURE, wall0)
@@ -413,9 +414,11 @@ class Engine:
         instance = rs.plugin(name, rs.params)
         box: dict[str, Any] = {}
 
+        plugin = rs.plugin
+
         def work() -> None:
             self.scope.bind_thread(token)
-            ctx.bind(name, rs.plugin.writes, attempt)
+            ctx.bind(name, plugin.writes, attempt)
             try:
                 box["outcome"] = instance.run(ctx)
             except Cancelled as exc:

@@ -8,10 +8,11 @@ composes as the names say.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 import SimpleITK as sitk
 
 
-def make_T(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:
+def make_T(rotation: np.ndarray | None = None, translation: ArrayLike | None = None) -> np.ndarray:
     """A 4x4 transform from a 3x3 rotation and a translation (mm)."""
     T = np.eye(4)
     if rotation is not None:

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Mapping
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
@@ -153,7 +153,7 @@ class LoadedMission:
         return out
 
 
-def _pydantic_message(err: dict[str, Any]) -> str:
+def _pydantic_message(err: Mapping[str, Any]) -> str:
     msg = str(err.get("msg", "invalid"))
     kind = err.get("type", "")
     if kind == "extra_forbidden":
@@ -277,9 +277,9 @@ def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMiss
                 floor_s = rs.plugin.min_timeout_s(rs.params)
                 timeout_s = spec.timeout_s or model.safe_timeout_s
                 if timeout_s < floor_s:
-                    key = (*where, "timeout_s") if spec.timeout_s else ("safe_timeout_s",)
+                    at = (*where, "timeout_s") if spec.timeout_s else ("safe_timeout_s",)
                     problems.append(
-                        doc.problem(key, f"the safe state's timeout {timeout_s:g} s is below {floor_s:.3g} s, the time {spec.plugin!r} needs for a full retract")
+                        doc.problem(at, f"the safe state's timeout {timeout_s:g} s is below {floor_s:.3g} s, the time {spec.plugin!r} needs for a full retract")
                     )
 
     if not any(s.terminal == "success" for s in model.states.values()):

@@ -10,7 +10,7 @@ if asked, when the HV area collapses. The volume's geometry comes from the sweep
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
@@ -57,7 +57,7 @@ class Acquire(State[AcquireParams]):
     requires = ("rig",)
     outcomes = ("done", "too_few")
     reads = ("p_branch", "body_surface")
-    writes = ("h_us", "acquired_slices", "acquisition", "acquired_frames")
+    writes: ClassVar[tuple[str, ...]] = ("h_us", "acquired_slices", "acquisition", "acquired_frames")
     description = "sweep the HV and stack the masks into the 3D image H_US (Algorithm 3)"
 
     def run(self, ctx: Context) -> str:

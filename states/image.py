@@ -12,6 +12,7 @@ the target with the target inside the field of view (the evaluation's success cr
 from __future__ import annotations
 
 import json
+from typing import Any
 
 import cv2
 import numpy as np
@@ -79,7 +80,7 @@ class Image(State[ImageParams]):
         p: ImageParams = self.params
         rig = ctx.require(Rig)
         rec = liver_recording(ctx)
-        truth = rig.truth
+        truth: Any = rig.truth  # the sim's oracle (None on the bench): scoring only
         run_dir = ctx.recorder.run_dir if ctx.recorder is not None else None
         n = int(round(2 * p.eps_mm / p.step_mm)) + 1
         results: list[TargetResult] = []

@@ -237,13 +237,13 @@ class HVLabelInput(ImageInput):
         paths = [_resolve(base_dir, ct.file), _resolve(base_dir, spec.file)]
         if any(p.is_dir() for p in paths):
             return []  # a DICOM CT: compared when the run loads it
-        grids = []
+        grids: list[Grid] = []
         for p in paths:
             reader = sitk.ImageFileReader()
             reader.SetFileName(str(p))
             reader.ReadImageInformation()
             grids.append((reader.GetSize(), reader.GetSpacing(), reader.GetOrigin(), reader.GetDirection()))
-        problem = _grid_difference(*grids)
+        problem = _grid_difference(grids[0], grids[1])
         return [f"{paths[1]}: not on the CT's grid: {problem}"] if problem else []
 
     @classmethod

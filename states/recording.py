@@ -153,7 +153,7 @@ class Telemetry(Monitor):
     """
 
     def __init__(self, recorder: RunRecorder, limit_n: float | None, rate_hz: float = TELEMETRY_HZ, flush_s: float = FLUSH_S) -> None:
-        super().__init__("telemetry", None)  # type: ignore[arg-type]
+        super().__init__("telemetry", None)
         self.recorder = recorder
         self.limit_n = limit_n
         self.period_s = 1.0 / rate_hz
@@ -326,7 +326,7 @@ class LiverRecording:
         self._body_mm = np.asarray(point_mm, dtype=float)
         r.send_blueprint(liver_blueprint(body_region(point_mm), self._force_limit_n))  # frame the body until registration
 
-    def contact(self, p0_mm: Sequence[float], force_n: float) -> None:
+    def contact(self, p0_mm: Sequence[float] | np.ndarray, force_n: float) -> None:
         if self.on:
             self.recorder.log("world/contact/p0", rr.Points3D([p0_mm], radii=3.0, colors=(0, 200, 255), labels=[f"p0 {force_n:.1f} N"]))  # type: ignore[union-attr]
 

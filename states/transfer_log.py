@@ -46,7 +46,7 @@ class ForcePeak(Monitor):
     description = "records the peak contact force of the moves between points"
 
     def __init__(self) -> None:
-        super().__init__("transfer_force_peak", None)  # type: ignore[arg-type]
+        super().__init__("transfer_force_peak", None)
         self.peak_n = 0.0
 
     def reset(self) -> None:

@@ -287,6 +287,7 @@ class SimProbe:
         _, labels = self.us.render(
             self.world.base_to_phantom_T(T), self.arm.contact_force_n(), with_labels=True, drag_probe_mm=self._drag(T)
         )
+        assert labels is not None
         return visible_labels(labels, self.us.fan, self.us.spacing_mm)
 
     def _drag(self, T_base_from_probe: np.ndarray) -> tuple[float, float]:

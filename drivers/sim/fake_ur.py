@@ -24,7 +24,7 @@ import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Protocol
+from typing import Any, Callable, Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -450,7 +450,7 @@ class FakeURController:
         self.sel = selectors.DefaultSelector()
         self.conns: dict[int, Conn] = {}
         self.listeners: dict[str, socket.socket] = {}
-        self.in_regs: dict[str, object] = {}
+        self.in_regs: dict[str, Any] = {}
         self.in_reg_time: dict[str, float] = {}
         self.in_use: dict[str, int] = {}  # input name -> owning connection fd
         self.out_int = [0] * 48
@@ -763,12 +763,12 @@ class FakeURController:
             elif command == wire.DATA_PACKAGE:
                 if not payload or self.silent_until is not None:
                     continue  # a silent link delivers nothing: the RTDE watchdog sees no kicks
-                recipe = conn.inputs.get(payload[0])
-                if recipe is None or not recipe.valid:
+                data_recipe = conn.inputs.get(payload[0])
+                if data_recipe is None or not data_recipe.valid:
                     self.log("rtde_error", error=f"data package for unknown recipe {payload[0]}")
                     continue
                 now = time.monotonic()
-                values = recipe.unpack(payload[1:])
+                values = data_recipe.unpack(payload[1:])
                 self.in_regs.update(values)
                 for name in values:
                     self.in_reg_time[name] = now

@@ -18,13 +18,14 @@ import ipaddress
 import numpy as np
 
 from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, FaultSpec, PlaneSurface
-from liverfsm.drivers.sim.robot import ArmParams, SimArm
+from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot
 from liverfsm.geometry import probe_down_pose
 
 from liverfsm.drivers.sim.profiles import PROFILE_NAMES as PROFILES
+from liverfsm.drivers.sim.profiles import ProfileName
 
 
-def arm_params_for(profile: str) -> ArmParams:
+def arm_params_for(profile: ProfileName) -> ArmParams:
     """The arm physics of a difficulty profile (the twin's own profiles)."""
     from liverfsm.drivers.sim.profiles import sim_profile
 
@@ -100,6 +101,7 @@ def build_controller(args: argparse.Namespace) -> FakeURController:
         if args.start_mm is not None:
             sim = sim.model_copy(update={"start_position_mm": tuple(args.start_mm)})
         rig = make_sim_rig(sim, CancelScope(), None)
+        assert isinstance(rig.robot, SimRobot)
         arm = rig.robot.arm  # the same SimArm (surface, tool error, sensor) the sim backend drives
         params = params.model_copy(update={"T_flange_from_probe": rig.calibration.T_flange_from_probe})
         return FakeURController(params, arm)

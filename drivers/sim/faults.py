@@ -74,7 +74,7 @@ def parse_fault(text: str) -> FaultSpec:
     state = None if m["state"] in (None, "*") else m["state"]
     try:
         return FaultSpec(
-            kind=kind,  # type: ignore[arg-type]
+            kind=kind,
             state=state,
             at_s=float(m["at"]) if m["at"] else 0.0,
             magnitude=float(m["mag"]) if m["mag"] else None,

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -109,7 +109,7 @@ class PhantomMotion:
             for s in self.slips
         ]
 
-    def restore(self, slips: list[dict[str, object]]) -> None:
+    def restore(self, slips: list[dict[str, Any]]) -> None:
         """Put back the slips of a checkpoint (a resumed run continues on the moved phantom).
 
         ValueError when an entry is not a slip: finite numbers, a travel under 50 mm.
@@ -117,14 +117,14 @@ class PhantomMotion:
         parsed = []
         try:
             for s in slips:
-                t = float(s["t_s"])  # type: ignore[arg-type]
-                tr = tuple(float(v) for v in s["translation_mm"])  # type: ignore[union-attr]
-                yaw = float(s["yaw_rad"])  # type: ignore[arg-type]
-                about = tuple(float(v) for v in s.get("about_mm", (0.0, 0.0)))  # type: ignore[union-attr]
+                t = float(s["t_s"])
+                tr = tuple(float(v) for v in s["translation_mm"])
+                yaw = float(s["yaw_rad"])
+                about = tuple(float(v) for v in s.get("about_mm", (0.0, 0.0)))
                 values = (t, *tr, yaw, *about)
                 if len(tr) != 2 or len(about) != 2 or not all(math.isfinite(v) for v in values) or math.hypot(*tr) > 50.0:
                     raise ValueError(s)
-                parsed.append(Slip(t, tr, yaw, about))  # type: ignore[arg-type]
+                parsed.append(Slip(t, tr, yaw, about))
         except (TypeError, KeyError, ValueError, AttributeError) as exc:
             raise ValueError(f"phantom_slips: not a list of slips ({str(exc)[:60]})") from None
         self.slips = parsed

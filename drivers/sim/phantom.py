@@ -476,8 +476,8 @@ def make_phantom(seed: int, spec: PhantomSpec | None = None) -> Phantom:
         HVLabel.LHV: ([0.28, 0.78, 0.56], [0.0, 0.6, 0.8]),
     }
     c_ivc = np.array([x_c, ivc_y, ivc_z])
-    for label, (d, root_dir) in dirs.items():
-        d = _unit(np.asarray(d) + rng.normal(0, 0.08, size=3))
+    for label, (d_prior, root_dir) in dirs.items():
+        d = _unit(np.asarray(d_prior) + rng.normal(0, 0.08, size=3))
         root = c_ivc + (ivc_r - 1.0) * _unit(root_dir) + np.array([rng.normal(0, 2.0), 0, 0])
         roots.append(root)
         gens = int(rng.integers(spec.hv_generations[0], spec.hv_generations[1] + 1))
@@ -498,8 +498,8 @@ def make_phantom(seed: int, spec: PhantomSpec | None = None) -> Phantom:
     main = Tube(points=np.linspace(main_start, hilum, 12), radii=np.linspace(pr, pr * 0.95, 12))
     portal = [main]
     pparams = TreeParams(generations=2, taper=0.85, angle_deg=(25.0, 45.0), length_ratio=(0.6, 0.85))
-    for d, r_frac, length in (([-0.25, -1.0, 0.25], 0.82, 34.0), ([-0.15, 1.0, 0.55], 0.72, 38.0)):
-        portal += grow_tree(rng, hilum, _unit(d), length, pr * r_frac, pparams, lambda p: inside_liver(p, 1.0))
+    for d_branch, r_frac, length in (([-0.25, -1.0, 0.25], 0.82, 34.0), ([-0.15, 1.0, 0.55], 0.72, 38.0)):
+        portal += grow_tree(rng, hilum, _unit(d_branch), length, pr * r_frac, pparams, lambda p: inside_liver(p, 1.0))
 
     spine_z = _uniform(rng, spec.spine_z_mm)
     aorta_pts = np.stack([ivc_x, np.full_like(ivc_x, 22.0), np.full_like(ivc_x, spine_z + 27.0)], axis=1)

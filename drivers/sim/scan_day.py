@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import Any, Callable
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -54,10 +55,10 @@ class ScanDayField:
     k: np.ndarray  # (M, 3) wave vectors (rad/mm)
     phase: np.ndarray  # (M,)
     amp: np.ndarray  # (M, 3) mm
-    surface_z: object  # (x, y) -> skin height (phantom frame), the depth reference
+    surface_z: Callable[[np.ndarray, np.ndarray], Any]  # (x, y) -> skin height (phantom frame), the depth reference
 
     @classmethod
-    def draw(cls, params: ScanDayParams, seed: int, surface_z: object) -> ScanDayField:
+    def draw(cls, params: ScanDayParams, seed: int, surface_z: Callable[[np.ndarray, np.ndarray], Any]) -> ScanDayField:
         rng = np.random.default_rng([int(seed), 0x5CA7])
         m = params.modes
         direction = rng.standard_normal((m, 3))
@@ -73,7 +74,7 @@ class ScanDayField:
     def envelope(self, points_mm: np.ndarray) -> np.ndarray:
         """e(depth) at points (..., 3): 1 at the skin, ``deep_fraction`` far below it."""
         p = np.asarray(points_mm, dtype=float)
-        top = np.asarray(self.surface_z(p[..., 0], p[..., 1]), dtype=float)  # type: ignore[operator]
+        top = np.asarray(self.surface_z(p[..., 0], p[..., 1]), dtype=float)
         depth = np.clip(np.nan_to_num(top - p[..., 2], nan=0.0), 0.0, None)
         f = self.params.deep_fraction
         return f + (1.0 - f) * np.exp(-depth / self.params.decay_mm)

@@ -409,10 +409,11 @@ class UltrasoundSim:
         self._row_norm = (target / np.maximum(mean_main, 1e-12)).astype(np.float32)[:, None]
         self._speckle_norm = np.float32(1.0)
         if self.params.sidelobe_db > -100:
+            assert side is not None  # _lateral_psf gives the side lobes above -100 dB
             ratio = float(np.abs(main).mean() / max(np.abs(side).mean(), 1e-12))
             self._side_scale = np.float32(10.0 ** (self.params.sidelobe_db / 20.0) * ratio)
 
-    def _lateral_psf(self, sig: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _lateral_psf(self, sig: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """The main lobe (widening away from the focus, variance-normalised per row) and the side-lobe pedestal."""
         near = gaussian_filter1d(sig, self._sig_lat[0], axis=1, truncate=2.5)
         far = gaussian_filter1d(sig, self._sig_lat[1], axis=1, truncate=2.5)
@@ -543,7 +544,7 @@ class UltrasoundSim:
         main, side = self._lateral_psf(sig)
         sig = main if side is None else main + side * self._side_scale
         # coupling: weak at light force, weaker where the face stands off the skin, none in uncoupled lines
-        loss_db = p.weak_coupling_db * (1.0 - frac)
+        loss_db: float | np.ndarray = p.weak_coupling_db * (1.0 - frac)
         if p.gap_coupling_db > 0:
             excess = np.clip((gap_mm - self._sag_mm * frac) / max(p.gel_mm, 1e-6), 0.0, 1.0)
             loss_db = loss_db + p.gap_coupling_db * excess

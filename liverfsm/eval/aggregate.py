@@ -263,5 +263,5 @@ def aggregate(config: dict[str, Any], trials: list[TrialResult], wall_s: float, 
         trials=trials,
         planned_trials=planned or len(trials),
         wall_s=wall_s,
-        cpu_s=sum(t.cpu_s for t in trials) if trials and all(t.cpu_s is not None for t in trials) else None,  # type: ignore[misc]
+        cpu_s=sum(t.cpu_s for t in trials) if trials and all(t.cpu_s is not None for t in trials) else None,
     )

@@ -42,7 +42,7 @@ def ray_problem(args: argparse.Namespace) -> str | None:
     return ray_missing()
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``eval`` command (entry point ``liverfsm.commands: eval``)."""
     p = subparsers.add_parser(
         "eval",

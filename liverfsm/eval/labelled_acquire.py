@@ -58,7 +58,7 @@ class LabelledAcquire(Acquire):
             return super().run(ctx)
         listener = _LabellingProbe(rig.probe, rig.truth, arm)
         probe = rig.probe
-        rig.probe = listener  # type: ignore[assignment]
+        rig.probe = listener
         try:
             outcome = super().run(ctx)
         finally:

@@ -53,7 +53,8 @@ def mission_ref(path: Path) -> str:
 
 
 def _split(ref: str) -> tuple[Path, str | None]:
-    location, sep, want = ref.rpartition(DIGEST_SEP)
+    location, sep, digest_part = ref.rpartition(DIGEST_SEP)
+    want: str | None = digest_part
     if not sep:
         location, want = ref, None
     if location.startswith(PACKAGE_PREFIX):

@@ -318,11 +318,11 @@ def write_plots(results: EvalResults, out: Path) -> list[str]:
         keys = ("precision", "recall", "dice")
         fig, ax = plt.subplots(figsize=(6, 3.6))
         x = np.arange(len(keys))
-        for i, s in enumerate(results.segmentation):
-            means = [getattr(s, k).mean or 0.0 for k in keys]
-            lo = [m - (getattr(s, k).min or 0.0) for m, k in zip(means, keys)]
-            hi = [(getattr(s, k).max or 0.0) - m for m, k in zip(means, keys)]
-            ax.bar(x + (i - 0.5) * 0.4, means, 0.4, yerr=[lo, hi], capsize=3, label=f"{s.model} ({s.kind})")
+        for i, seg in enumerate(results.segmentation):
+            means = [getattr(seg, k).mean or 0.0 for k in keys]
+            lo = [m - (getattr(seg, k).min or 0.0) for m, k in zip(means, keys)]
+            hi = [(getattr(seg, k).max or 0.0) - m for m, k in zip(means, keys)]
+            ax.bar(x + (i - 0.5) * 0.4, means, 0.4, yerr=[lo, hi], capsize=3, label=f"{seg.model} ({seg.kind})")
         ax.axhline(paper.SEGMENTATION_BRANCH_ABOVE, color="k", ls="--", lw=1, label="paper: branch model > 0.85 (phantom)")
         ax.set_xticks(x, keys)
         ax.set_ylim(0, 1)

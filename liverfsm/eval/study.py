@@ -67,7 +67,7 @@ class Study(BaseModel):
     target_trials: int | None = Field(None, ge=1, le=1000, description="target-imaging trials per point (default: trials)")
     targets: int = Field(100, ge=1, le=100)
     seed: int = Field(0, ge=0)
-    profiles: list[ProfileName] = Field(default_factory=lambda: ["bench"], min_length=1)
+    profiles: list[ProfileName] = Field(default_factory=lambda: list[ProfileName](["bench"]), min_length=1)
     methods: Methods = Field(None, description="default: the evaluation's default methods")
     set: dict[str, Any] = Field(default_factory=dict, description="mission overrides on every point: dotted key -> value")
     axes: dict[str, dict[str, list[Any]]] = Field(min_length=1, description="axis name -> {dotted key: values}; keys of one axis zip")
@@ -204,7 +204,7 @@ def _points(model: Study) -> list[Point]:
     base = _base(model)
     steps = [[(name, i) for i in range(len(next(iter(keys.values()))))] for name, keys in model.axes.items()]
     combos = itertools.product(*steps) if model.combine == "grid" else zip(*steps)
-    points = []
+    points: list[Point] = []
     for profile, combo in itertools.product(model.profiles, list(combos)):
         values: dict[str, Any] = {PROFILE_AXIS: profile} if len(model.profiles) > 1 else {}
         given = list(base)

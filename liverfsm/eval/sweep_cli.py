@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from liverfsm.eval.study import LoadedStudy
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``sweep`` command (entry point ``liverfsm.commands: sweep``)."""
     p = subparsers.add_parser(
         "sweep",
@@ -46,7 +46,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     study = load_study(args.study, list(args.set))  # SourceError: located problems, exit 2 (liverfsm.cli)
     out = Path(args.out) if args.out else Path("logs") / "sweep" / study.name
-    options = ExecutorOptions(**executor_options(args))  # type: ignore[arg-type]
+    options = ExecutorOptions(**executor_options(args))
     if args.dry_run:
         print_plan(study, out, options, args.fresh)
         return 0

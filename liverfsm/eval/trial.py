@@ -196,7 +196,7 @@ def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
     base = [f"inputs.targets={{file: {targets_csv.resolve()}}}"]
     out = TrialResult(
         spec=spec,
-        segmenter={m: ("unet" if package_weights_exist(m) else "classical") for m in ("full", "branch")},  # type: ignore[arg-type]
+        segmenter={m: ("unet" if package_weights_exist(m) else "classical") for m in ("full", "branch")},
         prefix_ok=False,
     )
 
@@ -292,7 +292,9 @@ def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool
         folder = run_dir / "images" / f"target_{t['index']:03d}"
         poses = json.loads((folder / "poses.json").read_text())
         centre = min(poses, key=lambda e: abs(e["offset_mm"]))
-        shape = cv2.imread(str(folder / centre["png"]), cv2.IMREAD_UNCHANGED).shape[:2]
+        image = cv2.imread(str(folder / centre["png"]), cv2.IMREAD_UNCHANGED)
+        assert image is not None, f"{folder / centre['png']} does not read"
+        shape = image.shape[:2]
         _, inside = plane_distance_mm(np.asarray(centre["T_base_from_probe"]), np.asarray(t["truth_mm"]), shape, spacing)
         scores.append(
             TargetScore(

@@ -25,6 +25,7 @@ Frames rendered here are test data only: never train on them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -71,7 +72,7 @@ def pixel_xz_mm(shape: tuple[int, int], spacing_mm: tuple[float, float]) -> tupl
     return x, z
 
 
-def _ray_attenuation(labels: np.ndarray, x: np.ndarray, z: np.ndarray, radius_mm: float, sx: np.ndarray, sz: np.ndarray, tissue: type) -> np.ndarray:
+def _ray_attenuation(labels: np.ndarray, x: np.ndarray, z: np.ndarray, radius_mm: float, sx: np.ndarray, sz: np.ndarray, tissue: Any) -> np.ndarray:
     """Per-scatterer factor from what lies between it and the array along its ray."""
     theta_px = np.arctan2(x, z + radius_mm)
     r_px = np.hypot(x, z + radius_mm)

@@ -270,6 +270,7 @@ def collect(out_dir: str | Path, params: CollectParams, progress: bool = True) -
                     force = float(rng.uniform(*params.force_range_n))
                     T = probe_pose_on_surface(phantom, float(x), float(y), placement.yaw_rad)
                     image, label = sim.render(T, force, with_labels=True)
+                    assert label is not None
                     label = visible_labels(label, sim.fan, sim.spacing_mm)  # nothing is labelled inside an acoustic shadow
                     has_hv = bool(np.isin(label, params.hv_labels).any())
                     keep = has_hv or rng.random() < params.keep_empty_fraction

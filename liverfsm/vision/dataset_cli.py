@@ -24,7 +24,7 @@ def cmd_import(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``dataset export DIR --to OUT [--format png|slicer]`` and ``dataset import DIR --from OUT``."""
     p = subparsers.add_parser("dataset", help="export a grid dataset for hand labelling, import the labels back")
     sub = p.add_subparsers(dest="dataset_command", required=True)

@@ -92,7 +92,7 @@ class FrameSource:
         if not ok or first is None:
             raise FrameSourceError(f"{path}: not an image or a video OpenCV can read")
         self.fps = float(self._capture.get(cv2.CAP_PROP_FPS)) or self.fps
-        self._stream_shape = to_grey(first).shape  # type: ignore[assignment]
+        self._stream_shape = to_grey(first).shape
         self._capture.set(cv2.CAP_PROP_POS_FRAMES, 0)
 
     def frame_shape(self) -> tuple[int, int] | None:
@@ -107,7 +107,7 @@ class FrameSource:
         for f in self._files:
             img = read_image(f)
             if shape is None:
-                shape = img.shape  # type: ignore[assignment]
+                shape = img.shape
             elif img.shape != shape:
                 raise FrameSourceError(f"{f}: frame is {img.shape[0]} x {img.shape[1]} px, the folder's first frame {shape[0]} x {shape[1]}")
         return shape

@@ -302,7 +302,7 @@ def _shrunk_fov_ji(h_us: sitk.Image, small: sitk.Image) -> np.ndarray | None:
     full = fov_mask_ji(h_us)
     cols, rows = small.GetSize()[:2]
     fi, fj = full.shape[1] // cols, full.shape[0] // rows
-    return full[: rows * fj, : cols * fi].reshape(rows, fj, cols, fi).all(axis=(1, 3))
+    return np.asarray(full[: rows * fj, : cols * fi].reshape(rows, fj, cols, fi).all(axis=(1, 3)))
 
 
 def _distance_map(mask: np.ndarray, spacing_kji: tuple[float, float, float]) -> np.ndarray:

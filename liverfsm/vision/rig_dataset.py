@@ -30,7 +30,7 @@ def _write_manifest(dataset_dir: Path, manifest: Manifest) -> Manifest:
 
 def _shard_record(dataset_dir: Path, name: str, arrays: dict[str, np.ndarray], session: int, backend: str, row: int, labels: LabelSource) -> Shard:
     path = dataset_dir / name
-    np.savez_compressed(path, **arrays)
+    np.savez_compressed(path, allow_pickle=False, **arrays)
     full, branch = arrays["full"], arrays["branch"]
     return Shard(
         file=name,

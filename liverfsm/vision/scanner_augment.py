@@ -61,8 +61,8 @@ def _u(rng: np.random.Generator, r: Range) -> float:
 
 def _rayleigh_field(rng: np.random.Generator, shape: tuple[int, int], sigma_axial: float, sigma_lateral: float) -> np.ndarray:
     """|complex Gaussian| blurred to a grain, normalised to unit mean: fully developed speckle."""
-    re = rng.standard_normal(shape).astype(np.float32)
-    im = rng.standard_normal(shape).astype(np.float32)
+    re: np.ndarray = rng.standard_normal(shape).astype(np.float32)
+    im: np.ndarray = rng.standard_normal(shape).astype(np.float32)
     if sigma_axial > 0.05 or sigma_lateral > 0.05:
         re = cv2.GaussianBlur(re, (0, 0), sigmaX=max(sigma_lateral, 0.05), sigmaY=max(sigma_axial, 0.05))
         im = cv2.GaussianBlur(im, (0, 0), sigmaX=max(sigma_lateral, 0.05), sigmaY=max(sigma_axial, 0.05))
@@ -87,7 +87,7 @@ def scanner_augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generato
     rows, cols = image.shape
     dr0 = p.twin_dynamic_range_db
     liver_db0 = p.twin_liver_grey * dr0 - dr0  # liver's level re the window top
-    amp = 10.0 ** ((image.astype(np.float32) / 255.0 * dr0 - dr0 - liver_db0) / 20.0)  # liver = 1
+    amp: np.ndarray = 10.0 ** ((image.astype(np.float32) / 255.0 * dr0 - dr0 - liver_db0) / 20.0)  # liver = 1
     amp[image <= 1] = 0.0  # below the twin's window: no echo known (the floor below fills it)
     if rng.random() < p.respeckle_p:
         smooth = cv2.GaussianBlur(amp, (0, 0), 1.2)

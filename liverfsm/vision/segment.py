@@ -251,7 +251,7 @@ class ClassicalSegmenter:
         inside = big > p.tissue_fraction * tissue_level
         dark = (smooth < p.dark_fraction * tissue_level) & inside
         dark[: self._px(p.min_depth_mm)] = False
-        m = dark.astype(np.uint8)
+        m: np.ndarray = dark.astype(np.uint8)
         m = cv2.morphologyEx(m, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self._odd(p.open_mm),) * 2))
         m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (self._odd(p.close_mm),) * 2))
         n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)

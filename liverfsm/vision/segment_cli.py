@@ -85,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
     segmenter = make_segmenter(args.segmenter, args.model, weights_dir=weights)
     identity = segmenter_identity(segmenter)
     assert identity is not None
-    want = (identity.frame_rows, identity.frame_cols) if identity.frame_rows else None
+    want = (identity.frame_rows, identity.frame_cols) if identity.frame_rows and identity.frame_cols else None
     if want and shape and shape != want and not args.resize:
         raise FrameSourceError(
             f"{args.source}: frames are {shape[0]} x {shape[1]} px but the {args.model!r} model takes {want[0]} x {want[1]} "
@@ -123,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
                 raise FrameSourceError(f"{args.source}: frame {f.index} is {got[0]} x {got[1]} px; expected {(want or first)[0]} x {(want or first)[1]} (or pass --resize)")
         images = np.stack([f.image for f in pending])
         if want and images.shape[1:] != want:
-            report.resized_from = tuple(images.shape[1:])  # type: ignore[assignment]
+            report.resized_from = tuple(images.shape[1:])
             images = np.stack([cv2.resize(im, (want[1], want[0]), interpolation=cv2.INTER_AREA) for im in images])
         masks = segmenter.segment(images)
         if lcc:
@@ -132,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
             rel = f"masks/{f.index:05d}_{f.name}.png"
             cv2.imwrite(str(out / rel), mask.astype(np.uint8) * 255)
             if writer is None:
-                fourcc = cv2.VideoWriter_fourcc(*OVERLAY_FOURCC[Path(overlay_name).suffix.lower()])
+                fourcc = cv2.VideoWriter.fourcc(*OVERLAY_FOURCC[Path(overlay_name).suffix.lower()])
                 writer = cv2.VideoWriter(str(out / overlay_name), fourcc, args.fps or source.fps, (image.shape[1], image.shape[0]), True)
             writer.write(overlay_frame(image, mask))
             report.frames.append(FrameResult(index=f.index, name=f.name, mask=rel, foreground_px=int(mask.sum())))
@@ -168,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
     return code
 
 
-def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Add ``segment SOURCE [--model full|branch] [--weights DIR] [--out DIR] ...`` (entry point ``liverfsm.commands: segment``)."""
     p = subparsers.add_parser(
         "segment",

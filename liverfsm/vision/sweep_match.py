@@ -88,4 +88,4 @@ def _pool(masks: np.ndarray, k: int) -> np.ndarray:
     R, C = -(-rows // k) * k, -(-cols // k) * k
     padded = np.zeros((n, R, C), dtype=bool)
     padded[:, :rows, :cols] = masks
-    return padded.reshape(n, R // k, k, C // k, k).any(axis=(2, 4))
+    return np.asarray(padded.reshape(n, R // k, k, C // k, k).any(axis=(2, 4)))

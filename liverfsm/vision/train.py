@@ -91,8 +91,8 @@ def augment_sample(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     """One augmented (image float32 in [0, ~1.5], mask bool) pair at the network's input size."""
     if p.scanner is not None:
         image, mask = scanner_augment(image, mask, rng, p.scanner)
-    img = image.astype(np.float32) / 255.0
-    m = mask.astype(np.float32)
+    img: np.ndarray = image.astype(np.float32) / 255.0
+    m: np.ndarray = mask.astype(np.float32)
     rows, cols = img.shape
     if rng.random() < p.flip_lr_p:
         img, m = img[:, ::-1], m[:, ::-1]
