@@ -35,15 +35,18 @@ def installed_modules(repo: Path = REPO) -> list[tuple[Path, str]]:
     return out
 
 
-def mypy_errors(repo: Path = REPO) -> list[str]:
-    """Every line mypy reports (errors and their notes), file paths relative to ``repo``."""
+def mypy_errors(repo: Path = REPO, extra: list[tuple[Path, str]] | None = None) -> list[str]:
+    """Every line mypy reports (errors and their notes), file paths relative to ``repo``.
+
+    ``extra``: more (file, module name) to check with the package (a user's plugin module).
+    """
     from mypy import build
     from mypy.main import process_options
     from mypy.modulefinder import BuildSource
 
     _, options = process_options(["--config-file", str(repo / "pyproject.toml"), "-c", "pass"])
     options.cache_dir = str(repo / ".mypy_cache")
-    sources = [BuildSource(str(path), name) for path, name in installed_modules(repo)]
+    sources = [BuildSource(str(path), name) for path, name in installed_modules(repo) + list(extra or [])]
     try:
         result = build.build(sources, options)
     except Exception as exc:  # mypy's CompileError: a blocking error (a syntax error) stops the whole check
