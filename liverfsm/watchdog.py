@@ -17,6 +17,7 @@ from typing import Any, Callable, ClassVar, Generic, TypeVar
 from pydantic import BaseModel, ConfigDict
 
 from liverfsm.cancel import CancelReason, CancelScope
+from liverfsm.plugin import bind_params_model
 
 
 class Trip(BaseModel):
@@ -45,8 +46,6 @@ class Monitor(ABC, Generic[P]):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        from liverfsm.plugin import bind_params_model
-
         bind_params_model(cls, Monitor)
 
     def __init__(self, name: str, params: P) -> None:
