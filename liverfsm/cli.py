@@ -289,7 +289,8 @@ def mission_schema(refs: Sequence[str] = ()) -> dict[str, Any]:
     rules = []
     names = []
     found, _ = _plugins([])
-    extra, failed = _plugins([r for r in refs if r not in {n for n, _ in found}])
+    more = [r for r in refs if r not in {n for n, _ in found}]
+    extra, failed = _plugins(more) if more else ([], [])
     if failed:
         raise RegistryError("; ".join(failed))
     for name, cls in found + extra:

@@ -60,7 +60,8 @@ def test_the_skeleton_lists_and_type_checks(skeleton: Path, monkeypatch: pytest.
     assert "lift_mm: float = 20.0  [> 0, <= 100]  how far to lift the probe tip" in listed
     schema = main(["schema", "hover:Hover"])
     rules = json.loads(capsys.readouterr().out)["$defs"]["StateSpec"]["allOf"]
-    assert schema == 0 and any(r["if"]["properties"]["plugin"]["const"] == "hover:Hover" for r in rules)
+    consts = [r["if"]["properties"]["plugin"]["const"] for r in rules]
+    assert schema == 0 and "hover:Hover" in consts and "safe_retract" in consts and len(consts) == len(set(consts))
     errors = [line for line in mypy_errors(extra=[(skeleton / "hover.py", "hover")]) if ": error:" in line]
     assert not errors, "\n".join(errors)
 
