@@ -22,7 +22,7 @@ def mission_graph_view() -> rrb.GraphView:
     """The state machine drawn natively where :func:`liverfsm.graph.graph_layout` puts it (no force simulation moving it)."""
     return rrb.GraphView(
         origin=GRAPH,
-        name="mission graph (current state highlighted)",
+        name="mission graph (current state highlighted; edges without a label: abort)",
         force_link=rrb.archetypes.ForceLink(enabled=False),
         force_many_body=rrb.archetypes.ForceManyBody(enabled=False),
         force_position=rrb.archetypes.ForcePosition(enabled=False),

@@ -13,6 +13,9 @@ NODE_COLOR = (110, 130, 160)
 CURRENT_COLOR = (255, 160, 0)
 CURRENT_SAFE_COLOR = (255, 60, 60)
 DONE_COLOR = (60, 220, 60)
+OUTCOME_COLOR = (150, 150, 150)  # the edges' outcome labels
+SAFE_LABEL_AT = 0.3  # an edge into the safe state has its label this far along from its source
+RETRY_LABEL_RISE = 22.0  # "retry" this far above a state that retries itself
 NODE_SPACING = (150.0, 70.0)  # graph view units between columns and between states of one column
 COLUMNS_PER_BAND = 5
 
@@ -129,10 +132,32 @@ def graph_layout(mission: LoadedMission) -> dict[str, tuple[float, float]]:
     return out
 
 
+def _routes(mission: LoadedMission) -> dict[tuple[str, str], list[str]]:
+    """The drawn edges (source, dest) and the outcomes that take each, in declaration order (no self-loops)."""
+    routes: dict[tuple[str, str], list[str]] = {}
+    for src, trigger, dest in mission.transitions():
+        if src != dest:
+            triggers = routes.setdefault((src, dest), [])
+            if trigger not in triggers:
+                triggers.append(trigger)
+    return routes
+
+
+def outcome_label(triggers: list[str]) -> str | None:
+    """What an edge's label node says: its outcomes, "abort" left out (every state has one to the safe state:
+    the legend says so); None when abort is all there is."""
+    named = [t for t in triggers if t != "abort"]
+    return " / ".join(named) if named else None
+
+
 def graph_nodes(mission: LoadedMission, current: str | None = None) -> rr.GraphNodes:
-    """The states as GraphNodes, ``current`` highlighted (red when it is the safe state or a failure)."""
+    """The states as GraphNodes, ``current`` highlighted (red when it is the safe state or a failure), then one
+    label node per edge with outcomes (GraphEdges carry no labels in rerun 0.41): at the edge's midpoint, or
+    nearer its source for edges into the safe state (they converge there); "retry" above a state that retries
+    itself (a self-loop is not drawn)."""
     layout = graph_layout(mission)
     names = list(mission.states)
+    retrying = {src for src, trigger, dest in mission.transitions() if src == dest and trigger == "retry"}
     colors = []
     for name in names:
         spec = mission.states[name].spec
@@ -143,13 +168,23 @@ def graph_nodes(mission: LoadedMission, current: str | None = None) -> rr.GraphN
         else:
             colors.append(DONE_COLOR if spec.terminal == "success" else CURRENT_COLOR)
     radii = [14.0 if name == current else 8.0 for name in names]
-    return rr.GraphNodes(names, positions=[layout[n] for n in names], labels=names, colors=colors, radii=radii, show_labels=True)
+    ids, labels, positions = list(names), list(names), [layout[n] for n in names]
+    outcomes = [(f"{n}->{n}", "retry", (layout[n][0], layout[n][1] - RETRY_LABEL_RISE)) for n in names if n in retrying]
+    for (src, dest), triggers in _routes(mission).items():
+        label = outcome_label(triggers)
+        if label is not None:
+            (x0, y0), (x1, y1) = layout[src], layout[dest]
+            f = SAFE_LABEL_AT if dest == mission.model.safe_state else 0.5
+            outcomes.append((f"{src}->{dest}", label, (x0 + f * (x1 - x0), y0 + f * (y1 - y0))))
+    for node_id, label, position in outcomes:
+        ids.append(node_id)
+        labels.append(label)
+        positions.append(position)
+        colors.append(OUTCOME_COLOR)
+        radii.append(2.0)
+    return rr.GraphNodes(ids, positions=positions, labels=labels, colors=colors, radii=radii, show_labels=True)
 
 
 def graph_edges(mission: LoadedMission) -> rr.GraphEdges:
     """The transitions as directed GraphEdges (an abort edge from every state that declares one)."""
-    seen: list[tuple[str, str]] = []
-    for src, _, dest in mission.transitions():
-        if (src, dest) not in seen and src != dest:
-            seen.append((src, dest))
-    return rr.GraphEdges(seen, graph_type=rr.GraphType.Directed)
+    return rr.GraphEdges(list(_routes(mission)), graph_type=rr.GraphType.Directed)

@@ -21,7 +21,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Iterator, Sequence
 
 WINDOW = (1920, 1080)
 
@@ -90,25 +90,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _open_tab(client: Any, view_name: str) -> None:
-    """Make the view named ``view_name`` (or the container holding it) the active tab of its Tabs container."""
-    info = client.get_blueprint()
-    bp = info.blueprint
-    target = next((k.lstrip("/") for k, v in bp.items() if v.get("ViewBlueprint", {}).get("display_name") == view_name), None)
-    if target is None:
-        raise ValueError(f"no view named {view_name!r} in the recording's layout")
-    for arch in bp.values():
-        box = arch.get("ContainerBlueprint", {})
-        if box.get("container_kind") == "Tabs" and target in box.get("contents", []):
-            box["active_tab"] = target
-    client.set_blueprint(bp, of="recording")
-
-
-def screenshots_at(rrd: Path, shots: Sequence[tuple[float, Path] | tuple[float, Path, str]], display: str, settle_s: float = 5.0) -> dict[Path, list[str]]:
-    """One picture per (mission time s, PNG path[, view name]), the viewer paused there; returns each picture's view reports.
-
-    A view name opens that view's tab first (the recording's layout otherwise untouched).
-    """
+def screenshots_at(rrd: Path, shots: Sequence[tuple[float, Path]], display: str, settle_s: float = 5.0) -> dict[Path, list[str]]:
+    """One picture per (mission time s, PNG path), the viewer paused there in the recording's own layout; returns each picture's view reports."""
     from rerun.experimental import ViewerClient  # experimental API: imported where used
 
     old = os.environ.copy()
@@ -122,12 +105,10 @@ def screenshots_at(rrd: Path, shots: Sequence[tuple[float, Path] | tuple[float, 
     try:
         client.open([str(Path(rrd).resolve())])
         time.sleep(settle_s)
-        for t_s, *_ in shots:  # first visit each time: the viewer loads (and decodes) the chunks there lazily
+        for t_s, _ in shots:  # first visit each time: the viewer loads (and decodes) the chunks there lazily
             client.set_time("mission_time", duration=float(t_s), play_state="paused")
             time.sleep(settle_s)
-        for t_s, png, *tab in shots:
-            if tab:
-                _open_tab(client, tab[0])
+        for t_s, png in shots:
             client.set_time("mission_time", duration=float(t_s), play_state="paused")
             time.sleep(settle_s)
             client.save_screenshot(str(Path(png).resolve()))

@@ -1,6 +1,5 @@
 """README screenshots of a run's recording in the real viewer, its saved layout untouched:
-the end of HVSearch, Acquire and SliceMatch and the end of the run; then the end with each
-phase plot's tab open (the slice-match curves, the centring offsets, the HV search).
+the end of HVSearch, Acquire and SliceMatch and the end of the run.
 
 Run: ``python scripts/review_gallery.py RUN_DIR --out docs/img`` (RUN_DIR from
 ``liverfsm run missions/liver_followup.yaml --autonomy full --out RUN_DIR``). Needs Xvfb and a
@@ -17,13 +16,11 @@ from pathlib import Path
 
 import cv2
 
-from liverfsm.states.recording_layout import CENTRING_VIEW, HV_SEARCH_VIEW, SLICE_MATCH_VIEW
 from liverfsm.viewer_shots import ViewerUnavailable, screenshots_at, virtual_display
 
 PHASES = ("HVSearch", "Acquire", "SliceMatch")
 AFTER_S = 0.01
 JPEG_QUALITY = 88
-TAB_SHOTS = (("slice_match", SLICE_MATCH_VIEW), ("centring", CENTRING_VIEW), ("hv_search", HV_SEARCH_VIEW))
 
 
 def phase_times(run_dir: Path) -> list[tuple[str, float]]:
@@ -53,20 +50,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     args.out.mkdir(parents=True, exist_ok=True)
     times = phase_times(args.run_dir)
-    shots: list = [(t, args.out / f"{args.prefix}{name.lower()}.png") for name, t in times]
-    end_s = times[-1][1]  # then the end again with each phase plot's tab open (one click in the viewer)
-    shots += [(end_s, args.out / f"{args.prefix}end_{tag}.png", view) for tag, view in TAB_SHOTS]
+    shots = [(t, args.out / f"{args.prefix}{name.lower()}.png") for name, t in times]
     try:
         with virtual_display() as display:
             reports = screenshots_at(rrd, shots, display)
     except ViewerUnavailable as exc:
         print(f"review_gallery: {exc}", file=sys.stderr)
         return 1
-    for t, png, *tab in shots:
+    for t, png in shots:
         jpg = png.with_suffix(".jpg")  # a tenth of the PNG's size, for the repository
         cv2.imwrite(str(jpg), cv2.imread(str(png)), [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
         png.unlink()
-        print(f"{jpg}  (mission time {t:.1f} s{', tab ' + tab[0] if tab else ''})")
+        print(f"{jpg}  (mission time {t:.1f} s)")
         for line in reports.get(png, []):
             print(f"  view report: {line}")
     return 0

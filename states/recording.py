@@ -14,10 +14,11 @@ Entity layout::
     world/robot/trajectory          LineStrips3D, the TCP path so far (points >= 1 mm apart)
     world/probe                     Transform3D, T_base_from_probe: its translation at 50 Hz from the ticks
                                     (the probe tip is the TCP), the whole pose per US frame
-    world/probe/us                  Transform3D + Pinhole: the metric image plane in the probe frame (from the first frame on)
+    world/probe/us                  Transform3D + Pinhole: the metric image plane in the probe frame (from the first frame on;
+                                    before it, from t = 0, a pinhole that draws nothing: the 2D entities under it have one)
     world/probe/us/image            EncodedImage (JPEG), every US frame a state reads
     world/probe/us/mask             SegmentationImage, its HV mask (cleared for frames no state segments)
-    world/camera                    Transform3D + Pinhole of the RGB-D camera at capture
+    world/camera                    Transform3D + Pinhole of the RGB-D camera at capture (a pinhole that draws nothing from t = 0 on)
     world/camera/rgb                EncodedImage (JPEG)
     world/camera/depth              DepthImage (uint16 mm)
     world/camera/body_mask          SegmentationImage, the body region
@@ -33,6 +34,7 @@ Entity layout::
     world/targets/g_hat             Points3D, registration's target estimates (base, class g_hat)
     world/targets/estimate          Points3D, slice-matched estimates r (base, class r, labelled t0..)
     world/targets/truth             Points3D, the sim's true target positions (class sim truth)
+    world/review/focus              Points3D, two transparent corners of the region the 3D eye follows (body, then CT HV)
     plots/force/contact             Scalars, |F| in N: the peak of each 20 ms window, so no spike is decimated away
     plots/force/limit               Scalars, the force watchdog's limit
     plots/hv_search/area            Scalars, HV area per waypoint (px)
@@ -67,8 +69,8 @@ from liverfsm.drivers.base import RgbdFrame, Rig, RobotTick, UsFrame
 from liverfsm.geometry import T_probe_from_image, apply
 from liverfsm.record import RunRecorder
 from liverfsm.states.recording_layout import (
-    CAMERA, CT_HV_BEFORE_COLOR, CT_HV_COLOR, FORCE_COLOR, H_US_COLOR, LIMIT_COLOR, PATH_COLOR, TARGET_CLASSES, TARGET_KINDS, TCP_COLOR, US,
-    body_region, legend_markdown, liver_blueprint, series_color,
+    CAMERA, CT_HV_BEFORE_COLOR, CT_HV_COLOR, FOCUS, FORCE_COLOR, H_US_COLOR, LIMIT_COLOR, PATH_COLOR, TARGET_CLASSES, TARGET_KINDS, TCP_COLOR, US,
+    body_region, focus_points, legend_markdown, liver_blueprint, placeholder_pinhole, series_color,
 )
 from liverfsm.watchdog import Monitor, Trip
 
@@ -251,6 +253,7 @@ class LiverRecording:
         self._force_limit_n: float | None = None
         self._score_axes = False
         self._body_mm: np.ndarray | None = None  # the body point the camera found: the skin, where the US plane starts
+        self._phase_spans_s: dict[str, tuple[float, float]] = {}  # first and last mission time of the HV search's and the centring's plots
         if not self.on:
             return
         r = recorder
@@ -262,6 +265,8 @@ class LiverRecording:
         r.log("world", rr.AnnotationContext(list(TARGET_CLASSES)), static=True)
         r.log(US, rr.AnnotationContext([BACKGROUND, HV_CLASS]), static=True)
         r.log(CAMERA, rr.AnnotationContext([BACKGROUND, BODY_CLASS]), static=True)
+        for parent in (US, CAMERA):  # the 3D view's 2D entities have a pinhole ancestor from the start (it draws nothing)
+            r.log(parent, placeholder_pinhole(), t_s=0.0)
         r.log("legend", rr.TextDocument(legend_markdown(), media_type=rr.MediaType.MARKDOWN), static=True)
         r.log("plots/force/contact", rr.SeriesLines(names="|F| peak per 20 ms (N)", colors=FORCE_COLOR, widths=1.5), static=True)
         r.log("plots/force/limit", rr.SeriesLines(names="force watchdog limit (N)", colors=LIMIT_COLOR, widths=2.0), static=True)
@@ -324,7 +329,19 @@ class LiverRecording:
         r.log(f"{CAMERA}/contact_px", rr.Points2D([uv], radii=4.0, colors=(0, 255, 0), labels=["body centroid"]), t_s=frame.t_s)
         r.log("world/contact/body_point", rr.Points3D([point_mm], radii=3.0, colors=(0, 255, 0), labels=["body centroid"]), t_s=frame.t_s)
         self._body_mm = np.asarray(point_mm, dtype=float)
-        r.send_blueprint(liver_blueprint(body_region(point_mm), self._force_limit_n))  # frame the body until registration
+        self._frame_region(body_region(point_mm), frame.t_s)  # the body until registration
+
+    def _frame_region(self, region: tuple[np.ndarray, np.ndarray], t_s: float | None = None) -> None:
+        """The 3D eye follows ``region`` from now on (FOCUS), at a distance that frames it (the re-sent blueprint)."""
+        r = self.recorder
+        assert r is not None
+        r.log(FOCUS, focus_points(*region), t_s=t_s)
+        r.send_blueprint(liver_blueprint(region, self._force_limit_n, self._phase_spans_s))
+
+    def _spanned(self, phase: str) -> None:
+        t = self.recorder.now()  # type: ignore[union-attr]
+        lo, hi = self._phase_spans_s.get(phase, (t, t))
+        self._phase_spans_s[phase] = (min(lo, t), max(hi, t))
 
     def contact(self, p0_mm: Sequence[float], force_n: float) -> None:
         if self.on:
@@ -336,6 +353,7 @@ class LiverRecording:
             r = self.recorder
             r.log("plots/hv_search/area", rr.Scalars(float(area_px)))  # type: ignore[union-attr]
             r.log("plots/hv_search/epsilon_0", rr.Scalars(float(epsilon_0_px)))  # type: ignore[union-attr]
+            self._spanned("hv_search")
 
     def centring(self, offset_px: float, tolerance_px: float) -> None:
         if self.on:
@@ -343,6 +361,7 @@ class LiverRecording:
             r.log("plots/centralize/offset_px", rr.Scalars(float(offset_px)))  # type: ignore[union-attr]
             r.log("plots/centralize/tolerance_px", rr.Scalars(float(tolerance_px)))  # type: ignore[union-attr]
             r.log("plots/centralize/tolerance_neg_px", rr.Scalars(-float(tolerance_px)))  # type: ignore[union-attr]
+            self._spanned("centralize")
 
     def label_confidence(self, confidence: float) -> None:
         """An auto-label's per-frame confidence (AutoLabel), beside the frame and its label."""
@@ -386,7 +405,7 @@ class LiverRecording:
         framed = apply(result.T(), points)  # the CT HV in the base frame, and the skin above it (the US plane)
         if self._body_mm is not None:
             framed = np.vstack([framed, self._body_mm + [0.0, 0.0, 10.0]])
-        r.send_blueprint(liver_blueprint((framed.min(axis=0), framed.max(axis=0)), self._force_limit_n))
+        self._frame_region((framed.min(axis=0), framed.max(axis=0)))
 
     def slice_scores(self, index: int, abscissa_mm: Sequence[float], scores: Sequence[float], chosen_mm: float | None = None) -> None:
         """A target's slice-matching score curve (per offset in sweep mode, per sweep x in single mode) and the chosen abscissa.
@@ -429,7 +448,7 @@ def target_points(points_mm: np.ndarray, kind: str, labelled: bool = False) -> r
 
 
 def registration_markdown(result: Any, summary: dict[str, Any] | None) -> str:
-    """The registration tab: overlap before/after, quality, and (on the sim) TRE and probe-frame error."""
+    """The registration metrics panel: overlap before/after, quality, and (on the sim) TRE and probe-frame error."""
     b, a = result.before, result.after
     rows = [f"| {name} | {getattr(b, name):.3f} | {getattr(a, name):.3f} |" for name in type(b).model_fields]
     lines = [f"**{result.method}**, start yaw {result.start_yaw_deg:g} deg, quality {result.quality:.3f}, {result.iterations} it, {result.wall_time_s:.1f} s", ""]

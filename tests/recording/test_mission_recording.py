@@ -20,7 +20,7 @@ ALWAYS = {
     "world/camera", "world/camera/rgb", "world/camera/depth", "world/camera/body_mask", "world/camera/contact_px",
     "world/contact/body_point", "world/contact/p0",
     "world/probe", "world/probe/us", "world/probe/us/image", "world/probe/us/mask",
-    "plots/hv_search/area", "plots/hv_search/epsilon_0", "legend",
+    "plots/hv_search/area", "plots/hv_search/epsilon_0", "legend", "world/review/focus",
     "plots/centralize/offset_px", "plots/centralize/tolerance_px", "plots/centralize/tolerance_neg_px",
 }
 AFTER_ACQUIRE = {"world/h_us"}
@@ -73,14 +73,28 @@ def test_review_entities_read_back(full: tuple[Path, Rrd]) -> None:
     assert len(nodes) == 1 + len(entered) + len(transitions)
     ids = rrd.rows("mission/graph", "GraphNodes:node_ids")[-1][1]
     final = next(e for e in reversed(evs) if e["kind"] == "transition")["dest"]
-    highlighted = [name for name, c in zip(ids, nodes[-1][1]) if c != nodes[0][1][0]]
-    assert highlighted == [final]
+    states = {e["state"] for e in entered}
+    highlighted = [name for name, c in zip(ids, nodes[-1][1]) if c != nodes[0][1][0] and "->" not in name]  # "A->B": an edge's outcome label
+    assert highlighted == [final] and states <= set(ids)
     # the probe (and the image under it) ends where the TCP ends: it follows the 50 Hz ticks
     assert np.allclose(rrd.rows("world/probe", "Transform3D:translation")[-1][1][0], rrd.rows("world/robot/tcp", "Transform3D:translation")[-1][1][0])
-    # no image plane before the first image: the pinhole is temporal, first logged with it
-    assert not any(c.is_static and "Pinhole:image_from_camera" in c.to_record_batch().schema.names for c in rrd.chunks["world/probe/us"])
-    first_image = rrd.rows("world/probe/us/image", "EncodedImage:blob")[0][0]["mission_time"]
-    assert rrd.rows("world/probe/us", "Pinhole:image_from_camera")[0][0]["mission_time"] == first_image
+    # no image plane before the first image: the pinhole is temporal, first logged with it; before it, from
+    # t = 0, a 1x1 transparent one (the 2D entities in the 3D view have a pinhole ancestor from the start)
+    for parent, image in (("world/probe/us", "world/probe/us/image"), ("world/camera", "world/camera/rgb")):
+        assert not any(c.is_static and "Pinhole:image_from_camera" in c.to_record_batch().schema.names for c in rrd.chunks[parent])
+        first_image = rrd.rows(image, "EncodedImage:blob")[0][0]["mission_time"]
+        resolutions = rrd.rows(parent, "Pinhole:resolution")
+        assert resolutions[0][0]["mission_time"] == 0 and resolutions[0][1] == [[1.0, 1.0]]
+        assert resolutions[1][0]["mission_time"] == first_image and resolutions[1][1][0][0] > 1
+    # the 3D eye follows the focus: the body region from the pick on, then the CT HV in the base frame (and the skin above)
+    focus = rrd.rows("world/review/focus", "Points3D:positions")
+    assert len(focus) == 2
+    body = rrd.rows("world/contact/body_point", "Points3D:positions")[-1][1][0]
+    assert np.all(np.asarray(focus[0][1][0]) <= body) and np.all(body <= np.asarray(focus[0][1][1]))
+    T = rrd.rows("world/ct", "Transform3D:mat3x3")[-1][1][0], rrd.rows("world/ct", "Transform3D:translation")[-1][1][0]
+    hv_base = np.asarray(rrd.rows("world/ct/hv", "Points3D:positions")[-1][1]) @ np.asarray(T[0]).reshape(3, 3).T + T[1]  # mat3x3 is column-major
+    np.testing.assert_allclose(focus[1][1][0], hv_base.min(axis=0), atol=1e-3)
+    assert np.all(hv_base.max(axis=0) <= np.asarray(focus[1][1][1]) + 1e-3)
     # one class per kind of target; labels on r only
     classes = {e: set(rrd.rows(e, "Points3D:class_ids")[-1][1]) for e in ("world/ct/targets", "world/targets/g_hat", "world/targets/truth")}
     assert classes == {"world/ct/targets": {1}, "world/targets/g_hat": {2}, "world/targets/truth": {4}}
@@ -201,7 +215,8 @@ def _hv_pixel_fraction(rgb: np.ndarray) -> float:
 
 
 def test_real_viewer_shows_the_liver_at_the_end_of_the_run(full: tuple[Path, Rrd], tmp_path: Path) -> None:
-    """The recording in the real viewer (software Vulkan under Xvfb), paused at the run's end, in its saved layout."""
+    """The recording in the real viewer (software Vulkan under Xvfb), in its saved layout: paused at the run's
+    end the 3D panel shows the liver; 0.5 s in (before the camera's and the probe's first frames) no view reports a problem."""
     import cv2
 
     from liverfsm.viewer_shots import ViewerUnavailable, screenshots_at, virtual_display
@@ -209,16 +224,17 @@ def test_real_viewer_shows_the_liver_at_the_end_of_the_run(full: tuple[Path, Rrd
     run_dir, _ = full
     assert _done(run_dir, "Register"), "the mission did not get past registration: no liver to look for"
     end_s = max(e["t_s"] for e in events(run_dir)) + 0.01
-    png = tmp_path / "end.png"
+    early, png = tmp_path / "early.png", tmp_path / "end.png"
     try:
         with virtual_display() as display:
-            reports = screenshots_at(run_dir / "run.rrd", [(end_s, png)], display)
+            reports = screenshots_at(run_dir / "run.rrd", [(0.5, early), (end_s, png)], display)
     except ViewerUnavailable as exc:
         pytest.skip(f"the real viewer cannot run here: {exc}")
+    assert reports[early] == [], reports[early]  # e.g. "2D visualizers require a pinhole ancestor" before the first frames
     rgb = cv2.imread(str(png))[:, :, ::-1]
     h, w, _ = rgb.shape
     assert (w, h) == (1920, 1080)
     assert rgb.std() > 20 and len(np.unique(rgb.reshape(-1, 3)[::97], axis=0)) > 200, "the picture is blank"
-    scene = rgb[int(0.10 * h) : int(0.55 * h), int(0.05 * w) : int(0.45 * w)]  # the middle of the 3D panel (left half, top 7/11)
+    scene = rgb[int(0.10 * h) : int(0.55 * h), int(0.04 * w) : int(0.34 * w)]  # the middle of the 3D scene panel (3/4 of the left half, top 7/11)
     assert _hv_pixel_fraction(scene) > 0.01, f"no liver (CT HV / H_US colours) where the 3D eye is framed: {_hv_pixel_fraction(scene):.4f}"
     assert reports[png] == [], reports[png]  # no view reports a problem (e.g. a 2D visualizer without its pinhole)

@@ -1,6 +1,6 @@
 """The recording's parts on small data: the US image plane's geometry, the telemetry's
 decimation (peaks and the tripping tick kept), H_US points, the review summary, the viewer
-sinks (file + live viewer over gRPC)."""
+sinks (file + live viewer over gRPC), the 3D eye's framing and focus, the mission graph's outcome labels."""
 
 from __future__ import annotations
 
@@ -154,6 +154,29 @@ def test_eye_frames_the_region() -> None:
     rays = (corners - position) / np.linalg.norm(corners - position, axis=1, keepdims=True)
     assert np.degrees(np.arccos(np.clip(rays @ view, -1, 1))).max() < 27.5  # within the viewer's field of view (see scripts/review_gallery.py's pictures)
     assert position[2] > hi[2]  # from above
+    assert next(v for k, v in fields.items() if "tracking_entity" in k) == "world/review/focus"  # then it follows the focus over time
+
+
+def test_mission_graph_labels_each_edge_with_its_outcomes() -> None:
+    """One label node per drawn edge that has an outcome other than abort, at the edge's midpoint; retries on the state."""
+    from liverfsm.graph import graph_edges, graph_layout, graph_nodes
+    from liverfsm.mission import load_mission
+
+    mission = load_mission(Path(__file__).resolve().parents[2] / "missions" / "liver_followup.yaml")
+    batches = {str(b.component_descriptor()).split(":")[-1]: b.as_arrow_array().to_pylist() for b in graph_nodes(mission, "Acquire").as_component_batches()}
+    nodes = {i: (label, pos) for i, label, pos in zip(batches["node_ids"], batches["labels"], batches["positions"])}
+    layout = graph_layout(mission)
+    assert nodes["Contact"][0] == "Contact" and nodes["Contact->Contact"][0] == "retry" and "Acquire->Acquire" not in nodes
+    assert nodes["Contact->Contact"][1][0] == layout["Contact"][0] and nodes["Contact->Contact"][1][1] < layout["Contact"][1]  # above it
+    assert nodes["HVSearch->HVSearchWide"][0] == "not_found" and nodes["Contact->SafeRetract"][0] == "no_body / no_contact"
+    assert nodes["Acquire->SafeRetract"][0] == "too_few / guard_failed"
+    np.testing.assert_allclose(nodes["Acquire->Register"][1], np.add(layout["Acquire"], layout["Register"]) / 2)
+    np.testing.assert_allclose(nodes["Acquire->SafeRetract"][1], 0.7 * np.array(layout["Acquire"]) + 0.3 * np.array(layout["SafeRetract"]))  # nearer the source
+    edges = [(e["first"], e["second"]) for e in next(b for b in graph_edges(mission).as_component_batches() if "edges" in str(b.component_descriptor())).as_arrow_array().to_pylist()]
+    labelled = {i for i in nodes if "->" in i} - {"Contact->Contact", "Centralize->Centralize", "Register->Register"}
+    abort_only = {f"{a}->{b}" for a, b in edges} - labelled
+    assert abort_only == {"HVSearch->SafeRetract", "SliceMatch->SafeRetract", "Image->SafeRetract", "Lift->SafeRetract"}  # their only way there is abort
+    assert labelled <= {f"{a}->{b}" for a, b in edges}
 
 
 def test_slice_scores_are_one_curve_per_target_with_the_chosen_offset(tmp_path: Path) -> None:
