@@ -21,6 +21,7 @@ from liverfsm.viewer_shots import ViewerUnavailable, screenshots_at, virtual_dis
 PHASES = ("HVSearch", "Acquire", "SliceMatch")
 AFTER_S = 0.01
 JPEG_QUALITY = 88
+SETTLE_S = 8.0  # per visit: on a loaded machine the viewer may still be decoding the last frames ("•••") after 5 s
 
 
 def phase_times(run_dir: Path) -> list[tuple[str, float]]:
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     shots = [(t, args.out / f"{args.prefix}{name.lower()}.png") for name, t in times]
     try:
         with virtual_display() as display:
-            reports = screenshots_at(rrd, shots, display)
+            reports = screenshots_at(rrd, shots, display, settle_s=SETTLE_S)
     except ViewerUnavailable as exc:
         print(f"review_gallery: {exc}", file=sys.stderr)
         return 1

@@ -81,6 +81,7 @@ TRAJECTORY_STEP_MM = 1.0
 TRAJECTORY_EVERY_S = 5.0  # the whole path is re-sent: not every flush
 MAX_POINTS = 20000
 US_PLANE_OFFSET_MM = 5.0  # pinhole apex this far off the image plane: a thin frame around the image
+US_FRAME_COLOR = (220, 220, 220)
 SCORE_SCALE = 40.0  # slice-match plot: plot units per unit of score (the offsets span about 20 mm)
 SCORE_FLOOR = 0.5  # ... and the score on its x axis line (the matches score 0.5 to 1; lower ones are drawn below it)
 
@@ -113,6 +114,7 @@ def us_pinhole(shape: tuple[int, int], spacing_mm: tuple[float, float], offset_m
         height=rows,
         image_plane_distance=offset_mm,
         line_width=0.5,
+        color=US_FRAME_COLOR,  # the plane's frame, light on the viewer's dark background
     )
 
 

@@ -92,9 +92,9 @@ def test_review_entities_read_back(full: tuple[Path, Rrd]) -> None:
     body = rrd.rows("world/contact/body_point", "Points3D:positions")[-1][1][0]
     assert np.all(np.asarray(focus[0][1][0]) <= body) and np.all(body <= np.asarray(focus[0][1][1]))
     T = rrd.rows("world/ct", "Transform3D:mat3x3")[-1][1][0], rrd.rows("world/ct", "Transform3D:translation")[-1][1][0]
-    hv_base = np.asarray(rrd.rows("world/ct/hv", "Points3D:positions")[-1][1]) @ np.asarray(T[0]).reshape(3, 3).T + T[1]  # mat3x3 is column-major
-    np.testing.assert_allclose(focus[1][1][0], hv_base.min(axis=0), atol=1e-3)
-    assert np.all(hv_base.max(axis=0) <= np.asarray(focus[1][1][1]) + 1e-3)
+    hv_base = np.asarray(rrd.rows("world/ct/hv", "Points3D:positions")[-1][1]) @ np.asarray(T[0]).reshape(3, 3) + T[1]  # mat3x3 is column-major: p @ R.T
+    framed = np.vstack([hv_base, np.add(body, [0.0, 0.0, 10.0])])  # the CT HV and the skin above it
+    np.testing.assert_allclose(focus[1][1], [framed.min(axis=0), framed.max(axis=0)], atol=0.05)  # float32 points
     # one class per kind of target; labels on r only
     classes = {e: set(rrd.rows(e, "Points3D:class_ids")[-1][1]) for e in ("world/ct/targets", "world/targets/g_hat", "world/targets/truth")}
     assert classes == {"world/ct/targets": {1}, "world/targets/g_hat": {2}, "world/targets/truth": {4}}

@@ -196,3 +196,28 @@ def test_slice_scores_are_one_curve_per_target_with_the_chosen_offset(tmp_path: 
         chosen = rrd.rows(f"plots/slice_match/target_{i:02d}/chosen", "Points2D:positions")[-1][1][0]
         assert chosen[0] == pytest.approx(i) and chosen[1] == pytest.approx(-SCORE_SCALE * (0.9 - SCORE_FLOOR), abs=1e-4)
     assert verify(tmp_path / "run.rrd").returncode == 0
+
+
+def test_phase_plots_span_their_phase_once_known(tmp_path: Path) -> None:
+    """The HV search's and the centring's time axes: the whole run until the phase has logged, then its span (the
+    viewer's default follows the time cursor and shows them empty later on)."""
+    from liverfsm.states.recording import LiverRecording
+    from liverfsm.states.recording_layout import PHASE_MARGIN_S, time_axis
+
+    def view_range(axis: object) -> dict:
+        return next(b for b in axis.as_component_batches() if "view_range" in str(b.component_descriptor())).as_arrow_array().to_pylist()[0]  # type: ignore[attr-defined]
+
+    assert view_range(time_axis(None)) == {"start": None, "end": None}
+    rec = RunRecorder(tmp_path, Summary(mission="t"))
+    liver = LiverRecording(rec, None)
+    now = [0.0]
+    rec.set_clock(lambda: now[0])
+    for t_s in (30.0, 40.0, 52.5):
+        now[0] = t_s
+        liver.hv_area(10, 500)
+    now[0] = 60.0
+    liver.centring(3.0, 8.0)
+    rec.close()
+    assert liver._phase_spans_s == {"hv_search": (30.0, 52.5), "centralize": (60.0, 60.0)}
+    ns = 1e9
+    assert view_range(time_axis(liver._phase_spans_s["hv_search"])) == {"start": (30.0 - PHASE_MARGIN_S) * ns, "end": (52.5 + PHASE_MARGIN_S) * ns}
