@@ -46,7 +46,8 @@ def twin_plane(seed: int, force: float, yaw: float, offset_mm: tuple[float, floa
     """The twin's side of a frame: tissue codes of the plane, the HV and branching-point labels
     (not yet cut by any shadow), and the twin's own B-mode frame for comparison."""
     from liverfsm.drivers.sim.phantom import make_phantom
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim
+    from liverfsm.drivers.sim.profiles import ultrasound_params_for
     from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask, probe_pose_on_surface
 
     if seed not in phantoms:

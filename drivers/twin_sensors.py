@@ -24,7 +24,7 @@ from liverfsm.clock import Clock
 from liverfsm.drivers.base import Calibration, Robot
 from liverfsm.drivers.sim.backend import SimCamera, SimProbe, SimSettings, make_sim_rig
 from liverfsm.drivers.sim.faults import FaultSchedule
-from liverfsm.drivers.sim.profiles import ProfileName
+from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES, ProfileName
 from liverfsm.drivers.sim.world import SimWorld
 from liverfsm.geometry import invert
 from liverfsm.watchdog import Watchdogs
@@ -36,7 +36,7 @@ class TwinSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     seed: int = Field(0, ge=0, description="the sim backend's trial (phantom, placement, tool error)")
-    profile: ProfileName = Field("bench", description="difficulty profile: ideal | bench | hard")
+    profile: ProfileName = Field(DEFAULT_PROFILE, description="difficulty profile: " + " | ".join(PROFILE_NAMES))
 
     def sim_settings(self) -> SimSettings:
         return SimSettings(seed=self.seed, profile=self.profile)

@@ -15,9 +15,11 @@ import SimpleITK as sitk
 from scipy.ndimage import map_coordinates
 
 from liverfsm.drivers.base import Calibration
-from liverfsm.drivers.sim.camera_render import CameraRenderer, camera_params_for
+from liverfsm.drivers.sim.camera_render import CameraRenderer
+from liverfsm.drivers.sim.profiles import camera_params_for
 from liverfsm.drivers.sim.phantom import Phantom, Tissue, make_phantom
-from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+from liverfsm.drivers.sim.ultrasound import UltrasoundSim
+from liverfsm.drivers.sim.profiles import ultrasound_params_for
 from liverfsm.geometry import apply, image_T_physical_from_index, invert, make_T, probe_down_pose, rot_z
 
 PALETTE = {

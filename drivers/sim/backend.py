@@ -25,7 +25,8 @@ from liverfsm.drivers.sim.camera_render import CameraRenderer
 from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault
 from liverfsm.drivers.sim.motion import ZERDINE_DENSITY_G_CM3, PhantomMotion, SlipDetector
 from liverfsm.drivers.sim.phantom import Phantom, PhantomSpec, Tissue, make_phantom
-from liverfsm.drivers.sim.profiles import ProfileName, SimProfile, sim_profile
+from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES, ProfileName
+from liverfsm.drivers.sim.profiles import SimProfile, sim_profile
 from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot
 from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
 from liverfsm.drivers.sim.scan_day import scan_day_phantom
@@ -54,7 +55,7 @@ class SimSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    profile: ProfileName = Field("bench", description="difficulty profile: ideal | bench | hard")
+    profile: ProfileName = Field(DEFAULT_PROFILE, description="difficulty profile: " + " | ".join(PROFILE_NAMES))
     seed: int = Field(0, ge=0, description="picks the phantom, its placement, the tool errors and the noise")
     faults: list[FaultSpec] = Field(default_factory=list, description="injected faults (or KIND@STATE strings)")
     phantom: PhantomSpec | None = Field(None, description="phantom build; None = the default adult size")

@@ -21,7 +21,7 @@ from liverfsm.geometry import invert
 
 
 class CameraRenderParams(BaseModel):
-    """Intrinsics, appearance and depth noise; ``camera_params_for`` sets them per profile."""
+    """Intrinsics, appearance and depth noise; the profile table (drivers/sim/profiles.py) sets them per profile."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -51,23 +51,6 @@ class CameraRenderParams(BaseModel):
 
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
-
-
-def camera_params_for(profile: str) -> CameraRenderParams:
-    """``ideal`` (noise-free), ``bench`` (D405-like noise and lighting), ``hard``."""
-    if profile == "ideal":
-        return CameraRenderParams(left_band=False)
-    if profile == "bench":
-        return CameraRenderParams(
-            brightness_jitter=0.08, tint_jitter=0.04, flicker=0.03, rgb_noise=3.0, texture=0.06,
-            disparity_noise_px=0.08, dropout=0.005,
-        )
-    if profile == "hard":
-        return CameraRenderParams(
-            brightness_jitter=0.18, tint_jitter=0.08, flicker=0.06, rgb_noise=6.0, texture=0.12,
-            disparity_noise_px=0.15, dropout=0.02, ambient=0.45,
-        )
-    raise ValueError(f"unknown camera profile {profile!r} (ideal, bench, hard)")
 
 
 def deproject(intrinsics: CameraIntrinsics, u: float, v: float, depth_mm: float) -> np.ndarray:

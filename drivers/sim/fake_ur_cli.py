@@ -21,7 +21,7 @@ from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURP
 from liverfsm.drivers.sim.robot import ArmParams, SimArm
 from liverfsm.geometry import probe_down_pose
 
-from liverfsm.drivers.sim.profiles import PROFILE_NAMES as PROFILES
+from liverfsm.drivers.sim.profile_names import PROFILE_NAMES as PROFILES
 
 
 def arm_params_for(profile: str) -> ArmParams:

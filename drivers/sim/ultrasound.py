@@ -72,7 +72,7 @@ def default_acoustics() -> dict[str, TissueAcoustics]:
 
 
 class UltrasoundParams(BaseModel):
-    """Every knob of the B-mode simulator; ``ultrasound_params_for`` sets them per profile."""
+    """Every knob of the B-mode simulator; the profile table (drivers/sim/profiles.py) sets them per profile."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -134,79 +134,6 @@ class UltrasoundParams(BaseModel):
         if self.probe != "curvilinear":
             return None
         return FanGeometry(radius_mm=self.fan_radius_mm, angle_deg=self.fan_angle_deg, depth_mm=self.fov_depth_mm)
-
-
-def ultrasound_params_for(profile: str) -> UltrasoundParams:
-    """``ideal`` (clean, little compression), ``bench`` (like the paper's bench), ``bench_cl``, ``hard``.
-
-    ``bench_cl`` is ``bench`` imaged with the paper's convex probe and every artefact of
-    :data:`VSCAN_AIR_CL` (the fan, the elevation slab, side-lobe clutter, coupling loss,
-    out-of-plane speckle decorrelation); ``hard`` adds them to its harder appearance.
-    ``bench`` keeps the linear thin plane and only the artefacts the shipped U-Nets were
-    measured to tolerate (reverberation, edge shadows) until they are retrained on the fan
-    (docs/evaluation-notes.md, "The probe's image").
-    """
-    if profile == "ideal":
-        return UltrasoundParams(
-            noise_db=-60.0,
-            tgc_db_per_cm_mhz=0.7,
-            dynamic_range_db=60.0,
-            deformation=DeformationParams(surface_mm_per_n=0.05),
-        )
-    if profile in ("bench", "bench_cl"):
-        probe = VSCAN_AIR_CL if profile == "bench_cl" else {k: VSCAN_AIR_CL[k] for k in _TOLERATED_BY_SHIPPED_UNETS}
-        return UltrasoundParams(
-            **probe,
-            noise_db=-38.0,
-            clutter=0.35,
-            texture=0.06,
-            banding_db=0.8,
-            gain_jitter_db=2.5,
-            echo_jitter=0.12,
-            psf_jitter=0.12,
-            deformation=DeformationParams(surface_mm_per_n=0.2),
-        )
-    if profile == "hard":
-        return UltrasoundParams(
-            **VSCAN_AIR_CL,
-            noise_db=-30.0,
-            gain_db=3.0,
-            dynamic_range_db=50.0,
-            tgc_db_per_cm_mhz=0.6,
-            clutter=0.6,
-            texture=0.12,
-            banding_db=1.5,
-            gain_jitter_db=5.0,
-            echo_jitter=0.25,
-            psf_jitter=0.25,
-            deformation=DeformationParams(surface_mm_per_n=0.35, depth_decay_mm=24.0),
-        )
-    raise ValueError(f"unknown ultrasound profile {profile!r} (ideal, bench, bench_cl, hard)")
-
-
-VSCAN_AIR_CL: dict[str, object] = dict(
-    probe="curvilinear",
-    fan_radius_mm=50.0,
-    fan_angle_deg=60.0,
-    elevation_fwhm_mm=3.0,
-    elevation_focus_mm=65.0,
-    elevation_spread=0.1,
-    speckle_elevation_mm=1.5,
-    sidelobe_db=-14.0,
-    sidelobe_width_mm=5.0,
-    reverberation=0.3,
-    reverberation_depth_mm=25.0,
-    edge_shadow_db_per_mm=2.0,
-    gap_coupling_db=10.0,
-)
-"""The paper's probe and the artefacts of real liver scans (each knob's source: docs/evaluation-notes.md).
-
-GE Vscan Air CL, convex head, 2-5 MHz (3.5 MHz centre). Its radius of curvature and opening
-angle are not published: 50 mm and 60 degrees are typical of abdominal convex arrays and
-should be measured on the bench from a frame's fan edges. Elevation slice 3 mm at a 65 mm
-lens focus, widening 0.1 mm per mm (Skolnick 1991: 3-8 mm over depth for abdominal probes).
-"""
-_TOLERATED_BY_SHIPPED_UNETS = ("reverberation", "reverberation_depth_mm", "edge_shadow_db_per_mm")
 
 
 def visible_labels(labels: np.ndarray, fan: FanGeometry | None = None, spacing_mm: tuple[float, float] = (0.5, 0.5)) -> np.ndarray:

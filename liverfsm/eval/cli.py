@@ -7,6 +7,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES
 from liverfsm.engine import EXIT_BAD_INPUT
 
 EXPERIMENTS = ("segmentation", "registration", "targets")
@@ -58,7 +59,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--target-trials", type=int, default=5, help="trials of the target-imaging experiment (paper: 5)")
     p.add_argument("--targets", type=int, default=100, help="targets per trial, spread over the 10 x 10 grid (paper: 100)")
     p.add_argument("--seed", type=int, default=0, help="base seed: trial t runs drivers.seed = seed + t")
-    p.add_argument("--profile", choices=["ideal", "bench", "bench_cl", "hard"], default="bench")
+    p.add_argument("--profile", choices=PROFILE_NAMES, default=DEFAULT_PROFILE, help="the twin's difficulty profile")
     p.add_argument("--methods", type=_csv, default=None, help="comma list of paper,default,no_slice_match,surface (default: all)")
     p.add_argument("--out", default="logs/eval", help="output directory (cache, results, report)")
     p.add_argument("--mission", default=None, help="mission file or packaged mission name (default: liver_followup, shipped with the package)")

@@ -35,7 +35,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from liverfsm.drivers.sim.profiles import ProfileName
+from liverfsm.drivers.sim.profile_names import ProfileName
 from liverfsm.eval.missions import find_mission, mission_ref
 from liverfsm.eval.runner import EvalConfig, Experiments, ExecutorOptions, Methods
 from liverfsm.mission import _validation_problems, load_mission

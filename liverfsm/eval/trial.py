@@ -316,7 +316,7 @@ def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool
 
 def _spacing(summary: dict[str, Any]) -> tuple[float, float]:
     """The probe's pixel spacing (the sim profile's ultrasound settings)."""
-    from liverfsm.drivers.sim.ultrasound import ultrasound_params_for
+    from liverfsm.drivers.sim.profiles import ultrasound_params_for
 
     return tuple(float(v) for v in ultrasound_params_for(summary.get("profile") or "bench").spacing_mm)  # type: ignore[return-value]
 

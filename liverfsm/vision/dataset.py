@@ -246,7 +246,8 @@ def collect_dataset(
 def collect(out_dir: str | Path, params: CollectParams, progress: bool = True) -> Manifest:
     """:func:`collect_dataset` from a ready :class:`CollectParams` (the CLI's default dataset)."""
     from liverfsm.drivers.sim.phantom import make_phantom
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
+    from liverfsm.drivers.sim.profiles import ultrasound_params_for
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from liverfsm.drivers.base import Calibration
-from liverfsm.drivers.sim.camera_render import CameraRenderer, camera_params_for, deproject, project
+from liverfsm.drivers.sim.camera_render import CameraRenderer, deproject, project
+from liverfsm.drivers.sim.profiles import camera_params_for
 from liverfsm.drivers.sim.phantom import make_phantom
 from liverfsm.geometry import apply, invert, make_T, probe_down_pose, rot_z
 

@@ -12,7 +12,8 @@ import pytest
 from scipy import ndimage as ndi
 
 from liverfsm.drivers.sim.phantom import Tissue, make_phantom
-from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
+from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
+from liverfsm.drivers.sim.profiles import ultrasound_params_for
 from liverfsm.fan import FanGeometry
 from liverfsm.geometry import probe_down_pose
 

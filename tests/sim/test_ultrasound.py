@@ -12,7 +12,8 @@ from liverfsm.drivers.sim.deformation import (
     undeformed_from_deformed_mm,
 )
 from liverfsm.drivers.sim.phantom import Tissue, make_phantom
-from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
+from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
+from liverfsm.drivers.sim.profiles import ultrasound_params_for
 from liverfsm.geometry import probe_down_pose
 
 LUMENS = [Tissue.IVC, Tissue.RHV, Tissue.MHV, Tissue.LHV, Tissue.PORTAL, Tissue.AORTA]

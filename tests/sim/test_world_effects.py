@@ -104,7 +104,8 @@ def test_drag_fades_with_depth_and_moves_the_image_plane_tissue():
     np.testing.assert_allclose(u[:, 0], 0.5 * np.exp(-np.array([0.0, 1.0, 3.0])))
     np.testing.assert_allclose(u[:, 1], 0.2 * np.exp(-np.array([0.0, 1.0, 3.0])))
     assert np.all(u[:, 2] == 0.0)
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim
+    from liverfsm.drivers.sim.profiles import ultrasound_params_for
 
     us = UltrasoundSim(make_phantom(0, COARSE), ultrasound_params_for("bench"), seed=1)
     T = make_T(None, np.array([0.0, 0.0, 160.0])) @ probe_down_pose(np.zeros(3))

@@ -115,7 +115,8 @@ def test_unet_from_package_shapes_and_speed_budget_input() -> None:
 def _fresh_twin_frames(seed: int, n: int = 24) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """An Acquire-like sweep (1.5 mm steps along x over the confluence) on a phantom no model saw."""
     from liverfsm.drivers.sim.phantom import make_phantom
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
+    from liverfsm.drivers.sim.profiles import ultrasound_params_for
     from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask, probe_pose_on_surface
 
     phantom = make_phantom(seed)

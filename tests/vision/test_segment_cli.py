@@ -22,7 +22,8 @@ N_FRAMES = 8
 def twin_frames() -> tuple[np.ndarray, np.ndarray]:
     """Eight bench frames 3 mm apart across the confluence of an unseen phantom, with HV truth."""
     from liverfsm.drivers.sim.phantom import make_phantom
-    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, ultrasound_params_for, visible_labels
+    from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
+    from liverfsm.drivers.sim.profiles import ultrasound_params_for
 
     phantom = make_phantom(321)
     sim = UltrasoundSim(phantom, ultrasound_params_for("bench"), seed=5)
