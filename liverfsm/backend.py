@@ -3,30 +3,70 @@
 The engine knows only this interface. A backend's ``open`` returns resources (the rig a
 liver state uses, or a toy driver in the engine's tests) with a mission clock, a hook that
 hears which state is running (the sim uses it to fire faults), and ``close``.
+
+A backend owns its command-line options: its ``Options`` model (a :class:`BackendOptions`)
+declares the flags (the sim's ``--seed``, ``--profile``, ``--fault``), reads them back and
+checks them against the mission. ``liverfsm run`` finds the option models through the
+``liverfsm.backend_options`` entry-point group (keyed like ``liverfsm.backends``), so it can
+declare the flags without importing any backend's drivers; :class:`RunOptions` carries the
+values a user gave, opaque to the core, to the backend's ``open``.
 """
 
 from __future__ import annotations
 
+import argparse
 from abc import ABC, abstractmethod
 from pathlib import Path
 from typing import Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from liverfsm.cancel import CancelScope
 from liverfsm.clock import Clock, WallClock
 from liverfsm.watchdog import Watchdogs
 
 
-class RunOptions(BaseModel):
-    """Command-line options a backend may use (the sim-only ones are ignored elsewhere)."""
+class BackendOptions(BaseModel):
+    """A backend's command-line options: none here; a backend subclasses it and names it ``Options``."""
 
     model_config = ConfigDict(extra="forbid")
 
-    seed: int | None = None
-    profile: str | None = None
-    faults: list[str] = Field(default_factory=list)
+    @classmethod
+    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
+        """Declare this backend's flags on ``liverfsm run``'s parser."""
+
+    @classmethod
+    def values_from(cls, args: argparse.Namespace) -> dict[str, Any]:
+        """The values of this backend's flags that the user gave (none given: empty)."""
+        return {}
+
+    @classmethod
+    def unusable(cls, values: dict[str, Any], backend: str) -> list[str]:
+        """Problem lines for these values given to a mission of another ``backend`` (ignored if none)."""
+        return []
+
+    def problems(self, states: list[str]) -> list[str]:
+        """Problem lines for these options with a mission of these states (empty if fine)."""
+        return []
+
+
+class RunOptions(BaseModel):
+    """How ``liverfsm run`` (or the evaluation) starts a run: the backend's options, the run folder."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    backend: dict[str, Any] = Field(default_factory=dict, description="the backend's options as given (its Options model's fields)")
     run_dir: Path | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _sim_fields_of_older_run_files(cls, data: Any) -> Any:
+        """run.json written before the backends owned their options had seed/profile/faults at the top."""
+        if isinstance(data, dict) and {"seed", "profile", "faults"} & set(data):
+            data = dict(data)
+            old = {k: data.pop(k) for k in ("seed", "profile", "faults") if k in data}
+            data["backend"] = {**{k: v for k, v in old.items() if v not in (None, [])}, **data.get("backend", {})}
+        return data
 
 
 class Resources:
@@ -54,8 +94,13 @@ class Resources:
 
 class Backend(ABC):
     Settings: ClassVar[type[BaseModel]]
+    Options: ClassVar[type[BackendOptions]] = BackendOptions
     description: ClassVar[str] = ""
-    supports_faults: ClassVar[bool] = False  # whether ``--fault`` means anything to it
+
+    @classmethod
+    def options(cls, run: RunOptions) -> BackendOptions:
+        """This backend's options from a run's (ValueError naming the bad one)."""
+        return cls.Options.model_validate(run.backend)
 
     @classmethod
     def preflight(cls, settings: BaseModel, states: set[str]) -> list[tuple[tuple[Any, ...], str]]:

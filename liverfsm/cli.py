@@ -28,7 +28,7 @@ from liverfsm.record import RunDirError, lock_run_dir
 from liverfsm.graph import to_dot, to_mermaid
 from liverfsm.mission import LoadedMission, Mission, load_mission
 from liverfsm.operator import AutoApprove, TerminalOperator
-from liverfsm.plugin import RegistryError, command_entry_points, state_registry
+from liverfsm.plugin import RegistryError, backend_options_registry, command_entry_points, state_registry
 from liverfsm.review import add_parser as add_review_parser
 from liverfsm.yamlsource import SourceError
 
@@ -103,7 +103,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if not args.mission:
             return _bad("liverfsm run: a MISSION file (or --resume RUN_DIR) is required")
         mission_path = Path(args.mission)
-        options = RunOptions(seed=args.seed, profile=args.profile, faults=list(args.fault or []))
+        options = RunOptions()
         base_dir = None
     try:
         mission = load_mission(mission_path, overrides, backend_override=args.backend)
@@ -111,9 +111,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         return _print_problems(exc)
     if base_dir is not None:
         mission.base_dir = base_dir
-    fault_problems = _fault_state_problems(options.faults, mission)
-    if fault_problems:
-        for line in fault_problems:
+    options, option_problems = _backend_options(args, mission, options, resumed=resume is not None)
+    if option_problems:
+        for line in option_problems:
             print(line, file=sys.stderr)
         return EXIT_BAD_INPUT
     needs_operator = [n for n, rs in mission.states.items() if rs.spec.approve]
@@ -172,17 +172,39 @@ def cmd_run(args: argparse.Namespace) -> int:
     return result.exit_code
 
 
-def _fault_state_problems(faults: list[str], mission: LoadedMission) -> list[str]:
-    """``--fault KIND@STATE`` naming a state the mission lacks would silently never fire; so
-    would any ``--fault`` on a backend without fault injection."""
-    out = []
-    if faults and not getattr(mission.backend, "supports_faults", False):
-        return [f"--fault #1: {faults[0]}: backend {mission.model.drivers.backend!r} injects no faults (only the sim does)"]
-    for n, text in enumerate(faults, start=1):
-        _, at, rest = text.partition("@")
-        state = rest.split("+", 1)[0].split("=", 1)[0].strip()
-        if at and state != "*" and state not in mission.states:
-            out.append(f"--fault #{n}: {text}: state {state!r} is not in the mission (states: {', '.join(mission.states)})")
+def _backend_options(
+    args: argparse.Namespace, mission: LoadedMission, options: RunOptions, resumed: bool
+) -> tuple[RunOptions, list[str]]:
+    """The mission's backend's options from the command line (a resumed run keeps its own), and
+    problem lines: options it rejects, or another backend's flags it cannot honour."""
+    name = mission.model.drivers.backend
+    own = mission.backend.Options
+    problems: list[str] = []
+    if not resumed:
+        values: dict[str, Any] = {}
+        for other, cls in _backend_option_models().items():
+            given = cls.values_from(args)
+            if cls is own:
+                values.update(given)
+            elif given:
+                problems += cls.unusable(given, name)
+        options = options.model_copy(update={"backend": values})
+    try:
+        problems += own.model_validate(options.backend).problems(list(mission.states))
+    except ValidationError as exc:
+        problems.append(f"liverfsm run: {one_line(exc)}")
+    return options, problems
+
+
+def _backend_option_models() -> dict[str, Any]:
+    """Backend name -> its options model (the ``liverfsm.backend_options`` group; a broken one is skipped)."""
+    registry = backend_options_registry()
+    out = {}
+    for name in registry.names():
+        try:
+            out[name] = registry.get(name)
+        except RegistryError as exc:
+            print(f"liverfsm: options of backend {name!r} unavailable: {exc}", file=sys.stderr)
     return out
 
 
@@ -309,9 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("run", help="run a mission")
     _add_mission_args(p, mission_optional=True)
-    p.add_argument("--seed", type=int, help="sim: phantom and placement seed")
-    p.add_argument("--profile", choices=["ideal", "bench", "bench_cl", "hard"], help="sim: difficulty profile")
-    p.add_argument("--fault", action="append", metavar="KIND@STATE", help="sim: inject a fault while STATE runs; repeatable")
+    for name, options_model in _backend_option_models().items():  # the sim's --seed, --profile, --fault
+        options_model.add_arguments(p.add_argument_group(f"{name} backend options"))
     p.add_argument("--out", help="run directory (default logs/<mission>-<UTC time>)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a run after its last completed state")
     p.add_argument("--autonomy", choices=["supervised", "full"], default="supervised", help="supervised: states marked approve wait for the operator")

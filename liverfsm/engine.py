@@ -122,8 +122,7 @@ class Engine:
         self.summary = Summary(
             mission=mission.name,
             backend=mission.model.drivers.backend,
-            seed=self.options.seed,
-            profile=self.options.profile,
+            backend_options=self.options.backend,
             resumed_from=str(resume_from) if resume_from else None,
         )
         self.recorder = RunRecorder(self.run_dir, self.summary, record=record, viewer=viewer)

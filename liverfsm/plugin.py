@@ -91,6 +91,7 @@ T = TypeVar("T")
 STATE_GROUP = "liverfsm.states"
 MONITOR_GROUP = "liverfsm.watchdogs"
 BACKEND_GROUP = "liverfsm.backends"
+BACKEND_OPTIONS_GROUP = "liverfsm.backend_options"  # a backend's command-line options, keyed like BACKEND_GROUP
 INPUT_GROUP = "liverfsm.inputs"
 COMMAND_GROUP = "liverfsm.commands"
 
@@ -189,6 +190,13 @@ def backend_registry() -> "Registry[Any]":
     from liverfsm.backend import Backend
 
     return Registry(BACKEND_GROUP, Backend, builtins={"none": "liverfsm.backend:NoBackend"})
+
+
+def backend_options_registry() -> "Registry[Any]":
+    """Each backend's options model (light modules: ``liverfsm run`` declares their flags at start)."""
+    from liverfsm.backend import BackendOptions
+
+    return Registry(BACKEND_OPTIONS_GROUP, BackendOptions)
 
 
 def input_registry() -> Registry[type[Input]]:

@@ -72,8 +72,9 @@ class Summary(BaseModel):
     reason: str | None = None
     exit_code: int | None = None
     backend: str = ""
-    seed: int | None = None
-    profile: str | None = None
+    backend_options: dict[str, Any] = Field(
+        default_factory=dict, description="the backend's command-line options as given (the sim: seed, profile, faults)"
+    )
     started: str = Field(default_factory=utc_now)
     ended: str | None = None
     wall_s: float | None = None

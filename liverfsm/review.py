@@ -64,6 +64,11 @@ def _table(rows: Sequence[Mapping[str, Any]], out: TextIO, indent: str = "  ") -
         print(indent + "  ".join(v.ljust(w) for v, w in zip(c, widths)), file=out)
 
 
+def _options(options: Mapping[str, Any]) -> str:
+    """The backend's options as given (``seed 3  profile bench  ``); none given: nothing."""
+    return "".join(f"{k} {','.join(map(str, v)) if isinstance(v, list) else v}  " for k, v in options.items())
+
+
 def print_summary(run_dir: Path, out: TextIO = sys.stdout) -> Summary:
     s = load_summary(run_dir)
     print(f"run {run_dir}: {s.mission}  outcome {s.outcome}  exit {s.exit_code}  final state {s.final_state}", file=out)
@@ -71,7 +76,7 @@ def print_summary(run_dir: Path, out: TextIO = sys.stdout) -> Summary:
         print(f"  reason: {s.reason}", file=out)
     wall = f"{s.wall_s:.1f} s" if s.wall_s is not None else "?"
     mission_t = f"{s.mission_time_s:.1f} s" if s.mission_time_s is not None else "?"
-    print(f"  backend {s.backend}  seed {s.seed}  profile {s.profile}  mission time {mission_t}  wall {wall}", file=out)
+    print(f"  backend {s.backend}  {_options(s.backend_options)}mission time {mission_t}  wall {wall}", file=out)
     print(f"states ({len(s.states)}):", file=out)
     width = max([len(r.name) for r in s.states] + [5])
     for r in s.states:

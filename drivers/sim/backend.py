@@ -15,7 +15,7 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from liverfsm.backend import Backend, Resources, RunOptions
+from liverfsm.backend import Backend, BackendOptions, Resources, RunOptions
 from liverfsm.cancel import CancelScope
 from liverfsm.clock import Clock, VirtualClock
 from liverfsm.drivers.base import Calibration, ProbeTick, Rig, RgbdFrame, Robot, UsFrame
@@ -23,6 +23,7 @@ from liverfsm.drivers.safety import MAX_CONTACT_FORCE_N, install_safety_monitors
 from liverfsm.drivers.sim.annotation import annotated
 from liverfsm.drivers.sim.camera_render import CameraRenderer
 from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault
+from liverfsm.drivers.sim.options import SimOptions
 from liverfsm.drivers.sim.motion import ZERDINE_DENSITY_G_CM3, PhantomMotion, SlipDetector
 from liverfsm.drivers.sim.phantom import Phantom, PhantomSpec, Tissue, make_phantom
 from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES, ProfileName
@@ -509,7 +510,7 @@ class SimBackend(Backend):
     """
 
     Settings: ClassVar[type[BaseModel]] = SimSettings
-    supports_faults: ClassVar[bool] = True
+    Options: ClassVar[type[BackendOptions]] = SimOptions
 
     @classmethod
     def preflight(cls, settings: BaseModel, states: set[str]) -> list[tuple[tuple[Any, ...], str]]:
@@ -526,13 +527,9 @@ class SimBackend(Backend):
     @classmethod
     def open(cls, settings: BaseModel, options: RunOptions, scope: CancelScope, watchdogs: Watchdogs) -> Resources:
         assert isinstance(settings, SimSettings)
-        updates: dict[str, Any] = {}
-        if options.seed is not None:
-            updates["seed"] = options.seed
-        if options.profile is not None:
-            updates["profile"] = options.profile
-        if options.faults:
-            updates["faults"] = [*settings.faults, *(parse_fault(f) for f in options.faults)]
+        sim_options = cls.options(options)
+        assert isinstance(sim_options, SimOptions)
+        updates = sim_options.settings_updates(settings.faults)
         if updates:
             settings = SimSettings.model_validate({**settings.model_dump(), **updates})
         install_safety_monitors(watchdogs)

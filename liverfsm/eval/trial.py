@@ -160,7 +160,7 @@ def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
     mission = load_mission(spec.mission, [*TIMEOUTS, *DETERMINISTIC, *spec.overrides, *overrides])
-    options = RunOptions(seed=spec.seed, profile=spec.profile, run_dir=folder)
+    options = RunOptions(backend={"seed": spec.seed, "profile": spec.profile}, run_dir=folder)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the segmenter fallback, once per state
         result = Engine(mission, folder, options=options, record=False, resume_from=resume_from, resume_at=resume_at).run()
@@ -318,7 +318,7 @@ def _spacing(summary: dict[str, Any]) -> tuple[float, float]:
     """The probe's pixel spacing (the sim profile's ultrasound settings)."""
     from liverfsm.drivers.sim.profiles import ultrasound_params_for
 
-    return tuple(float(v) for v in ultrasound_params_for(summary.get("profile") or "bench").spacing_mm)  # type: ignore[return-value]
+    return tuple(float(v) for v in ultrasound_params_for((summary.get("backend_options") or {}).get("profile") or "bench").spacing_mm)  # type: ignore[return-value]
 
 
 def finite(values: list[float | None]) -> list[float]:

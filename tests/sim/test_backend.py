@@ -227,13 +227,28 @@ def test_backend_open_applies_the_command_line_options():
     dogs = Watchdogs([], scope)
     rig = SimBackend.open(
         SimSettings(seed=1, phantom=COARSE),
-        RunOptions(seed=5, profile="hard", faults=["no_body@Locate"]),
+        RunOptions(backend={"seed": 5, "profile": "hard", "faults": ["no_body@Locate"]}),
         scope,
         dogs,
     )
     assert isinstance(rig, SimRig)
     assert rig.settings.seed == 5 and rig.profile.name == "hard"
     assert [(f.kind, f.state) for f in rig.faults.faults] == [("no_body", "Locate")]
+
     snap = rig.snapshot()
     assert snap["t_s"] == 0.0 and np.allclose(snap["T_base_from_tcp"], rig.robot.tcp_pose())
     rig.close()
+
+
+def test_the_sim_owns_its_options_and_old_run_files_still_read():
+    from liverfsm.drivers.sim.options import SimOptions
+    from liverfsm.plugin import backend_options_registry
+
+    assert SimBackend.Options is SimOptions is backend_options_registry().get("sim")
+    with pytest.raises(ValueError, match="profile"):
+        SimBackend.options(RunOptions(backend={"profile": "easy"}))
+    old = RunOptions.model_validate({"seed": 4, "profile": None, "faults": ["no_body@A"], "run_dir": None})
+    assert old.backend == {"seed": 4, "faults": ["no_body@A"]}
+    assert SimOptions(faults=["no_body@A", "no_body@*"]).problems(["B"]) == [
+        "--fault #1: no_body@A: state 'A' is not in the mission (states: B)"
+    ]
