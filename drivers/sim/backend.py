@@ -22,7 +22,7 @@ from liverfsm.drivers.base import Calibration, ProbeTick, Rig, RgbdFrame, Robot,
 from liverfsm.drivers.safety import MAX_CONTACT_FORCE_N, install_safety_monitors, workspace_problems
 from liverfsm.drivers.sim.annotation import annotated
 from liverfsm.drivers.sim.camera_render import CameraRenderer
-from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault
+from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault, twin_faults
 from liverfsm.drivers.sim.options import SimOptions
 from liverfsm.drivers.sim.motion import ZERDINE_DENSITY_G_CM3, PhantomMotion, SlipDetector
 from liverfsm.drivers.sim.phantom import Phantom, PhantomSpec, Tissue, make_phantom
@@ -84,6 +84,11 @@ class SimSettings(BaseModel):
         if isinstance(value, list):
             return [parse_fault(v) if isinstance(v, str) else v for v in value]
         return value
+
+    @field_validator("faults")
+    @classmethod
+    def _twin_faults(cls, faults: list[FaultSpec]) -> list[FaultSpec]:
+        return twin_faults(faults)
 
     @field_validator("arm")
     @classmethod

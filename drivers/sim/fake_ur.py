@@ -24,12 +24,13 @@ import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Literal, Protocol
+from typing import Annotated, Callable, Literal, Protocol
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from liverfsm.drivers.sim import rtde_wire as wire
+from liverfsm.drivers.sim.faults import FaultSpec, controller_faults
 from liverfsm.drivers.sim.trajectory import linear_profile
 from liverfsm.geometry import T_from_ur_pose, invert, make_T, ur_pose_from_T
 
@@ -72,24 +73,6 @@ class ArmModel(Protocol):
     def finish_move(self) -> None: ...
 
 
-class FaultSpec(BaseModel):
-    """One injected fault: at ``at_s`` after start (CLI) or now (control port)."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    kind: Literal["drop", "silence", "protective_stop", "force_spike"]
-    at_s: float = Field(0.0, ge=0)
-    duration_s: float | None = Field(
-        None, ge=0, description="drop: ports closed this long, silence: link quiet this long (None: for good); spike: length"
-    )
-    force_n: float = Field(80.0, description="force spike added to the reported z force")
-    during: Literal["servo", "stop"] | None = Field(
-        None,
-        description="armed at at_s, fires at the first tick of a servoL stream (a force-held move) or on the next "
-        "stop command, before the controller answers it (None: fires at at_s)",
-    )
-
-
 class FakeURParams(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -104,7 +87,7 @@ class FakeURParams(BaseModel):
     contact_threshold_n: float = Field(5.0, gt=0, description="tool_contact(): force that counts as contact")
     servo_max_speed_mm_s: float = Field(1000.0, gt=0)
     protective_stop_decel_mm_s2: float = Field(5000.0, gt=0)
-    faults: list[FaultSpec] = Field(default_factory=list)
+    faults: Annotated[list[FaultSpec], AfterValidator(controller_faults)] = Field(default_factory=list)
     control_port: int = CONTROL_PORT
 
 
@@ -612,7 +595,7 @@ class FakeURController:
         return any(f.kind == "drop" for f in due)
 
     def inject(self, fault: FaultSpec) -> None:
-        self.log("fault", fault=fault.kind, duration_s=fault.duration_s, force_n=fault.force_n, during=fault.during, tick=self.ticks)
+        self.log("fault", fault=fault.kind, duration_s=fault.duration_s, force_n=fault.spike_n(), during=fault.during, tick=self.ticks)
         if fault.kind == "drop":
             self.drop_connections()
             if fault.duration_s is not None:
@@ -625,7 +608,7 @@ class FakeURController:
             self.protective_stop("injected fault")
         elif fault.kind == "force_spike":
             # a true force on the probe (a collision, the patient moving), base +z
-            self.arm.set_external_force(np.array([0.0, 0.0, fault.force_n]))
+            self.arm.set_external_force(np.array([0.0, 0.0, fault.spike_n()]))
             self.spike_until = time.monotonic() + (fault.duration_s if fault.duration_s is not None else 0.05)
 
     def drop_connections(self) -> None:
@@ -887,7 +870,9 @@ class FakeURController:
     def control_reply(self, req: dict) -> dict:
         op = req.get("op")
         if op == "fault":
-            self.arm_or_inject(FaultSpec.model_validate({k: v for k, v in req.items() if k != "op"}))
+            fault = FaultSpec.model_validate({k: v for k, v in req.items() if k != "op"})
+            controller_faults([fault])
+            self.arm_or_inject(fault)
             return {"ok": True}
         if op == "status":
             return {

@@ -17,7 +17,8 @@ import ipaddress
 
 import numpy as np
 
-from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, FaultSpec, PlaneSurface
+from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, PlaneSurface
+from liverfsm.drivers.sim.faults import FaultSpec, controller_faults
 from liverfsm.drivers.sim.robot import ArmParams, SimArm
 from liverfsm.geometry import probe_down_pose
 
@@ -44,7 +45,7 @@ def parse_fault(text: str) -> FaultSpec:
             spec["force_n"] = float(parts[2])
         if during:
             spec["during"] = during
-        return FaultSpec.model_validate(spec)
+        return controller_faults([FaultSpec.model_validate(spec)])[0]
     except Exception as e:
         raise argparse.ArgumentTypeError(f"bad fault {text!r} (KIND@AT_S[:DURATION_S[:FORCE_N]][/DURING], KIND in drop, silence, protective_stop, force_spike, DURING in servo, stop): {e}")
 

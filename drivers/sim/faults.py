@@ -1,51 +1,126 @@
-"""Faults the digital twin can inject, to test that missions fail safe.
+"""Faults the simulators inject, to test that missions and drivers fail safe: one :class:`FaultSpec`.
 
-A fault fires while a named mission state runs (the engine tells the rig which state it
-entered, :meth:`FaultSchedule.enter`), from ``at_s`` seconds into that state. Configured in a
-mission under ``drivers.sim.faults`` or on the command line as ``KIND@STATE``.
+The digital twin's faults fire while a named mission state runs (the engine tells the rig
+which state it entered, :meth:`FaultSchedule.enter`), from ``at_s`` seconds into that state.
+Configured in a mission under ``drivers.faults`` or on the command line as ``KIND@STATE``.
 
-- ``force_spike``: an external force of ``magnitude`` N (default 80, above any mission's
+- ``force_spike``: an external force of ``force_n`` N (default 80, above any mission's
   force limit, below the 150 N protective stop) pushes up on the probe.
-- ``frame_freeze``: the probe stops delivering new frames (for ``magnitude`` s, default: for
+- ``frame_freeze``: the probe stops delivering new frames (for ``duration_s``, default: for
   the rest of the state).
 - ``frame_dropout``: the probe delivers black frames (same duration rule).
 - ``protective_stop``: the arm's controller latches a protective stop, once per entry.
 - ``no_body``: the camera sees an empty table.
+
+The fake UR controller (drivers/sim/fake_ur.py, ``liverfsm sim-ur``) takes the same model for
+its wire-level faults, ``at_s`` after it starts (or at once, from its control port): ``drop``
+(ports closed, for ``duration_s`` or for good), ``silence`` (nothing sent or read), a
+``protective_stop`` and a ``force_spike`` (``force_n`` for ``duration_s``, default 0.05 s),
+optionally armed until a servoL stream or a stop command (``during``).
+:meth:`FaultSpec.twin_problem` and :meth:`FaultSpec.controller_problem` say which fields and
+kinds each simulator honours. The mission form's ``magnitude`` (``KIND@STATE=MAGNITUDE``) is
+``force_n`` for a spike and ``duration_s`` for a frame freeze or dropout.
 """
 
 from __future__ import annotations
 
 import re
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-FaultKind = Literal["force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body"]
-FAULT_KINDS: tuple[str, ...] = ("force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body")
+FaultKind = Literal["force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body", "drop", "silence"]
+FAULT_KINDS: tuple[str, ...] = ("force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body")  # the twin's
+CONTROLLER_FAULT_KINDS: tuple[str, ...] = ("drop", "silence", "protective_stop", "force_spike")  # the fake UR controller's
 DEFAULT_SPIKE_N = 80.0
 _TIMED = ("frame_freeze", "frame_dropout")
 
 
 class FaultSpec(BaseModel):
-    """One injected fault: what, during which state, how long after entering it, how strong."""
+    """One injected fault: what, when (in which state, how long after), how long, how strong."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     kind: FaultKind
-    state: str | None = Field(None, description="mission state during which it fires; None = the whole run")
-    at_s: float = Field(0.0, ge=0, description="delay after the state is entered (mission clock, s)")
-    magnitude: float | None = Field(
-        None, gt=0, description="force_spike: newtons; frame_freeze/frame_dropout: duration (s); else unused"
+    state: str | None = Field(None, description="twin: mission state during which it fires; None = the whole run")
+    at_s: float = Field(0.0, ge=0, description="delay after the state is entered (twin, mission clock) or the controller starts (s)")
+    duration_s: float | None = Field(
+        None, ge=0, description="frame_freeze/frame_dropout: how long (None: the rest of the state); controller: how long "
+        "a drop or silence lasts (None: for good) or a spike (None: 0.05 s)",
+    )
+    force_n: float | None = Field(None, description=f"force_spike: the force (None: {DEFAULT_SPIKE_N:g} N)")
+    during: Literal["servo", "stop"] | None = Field(
+        None,
+        description="controller: armed at at_s, fires at the first tick of a servoL stream (a force-held move) or on the "
+        "next stop command, before the controller answers it (None: fires at at_s)",
     )
 
-    @model_validator(mode="after")
-    def _magnitude_meaningful(self) -> FaultSpec:
-        if self.magnitude is not None and self.kind not in ("force_spike", *_TIMED):
-            raise ValueError(f"fault {self.kind} takes no magnitude")
-        return self
+    @model_validator(mode="before")
+    @classmethod
+    def _magnitude(cls, data: Any) -> Any:
+        """The mission form's ``magnitude``: a spike's newtons, a frame fault's seconds."""
+        if not isinstance(data, dict) or "magnitude" not in data:
+            return data
+        data = dict(data)
+        magnitude = data.pop("magnitude")
+        if magnitude is None:
+            return data
+        if not isinstance(magnitude, (int, float)) or isinstance(magnitude, bool) or not magnitude > 0:
+            raise ValueError(f"magnitude: Input should be greater than 0 (got {magnitude!r})")
+        kind = data.get("kind")
+        if kind == "force_spike":
+            data["force_n"] = magnitude
+        elif kind in _TIMED:
+            data["duration_s"] = magnitude
+        else:
+            raise ValueError(f"fault {kind} takes no magnitude")
+        return data
+
+    @property
+    def magnitude(self) -> float | None:
+        """The mission form's magnitude: ``force_n`` of a spike, ``duration_s`` of a frame fault."""
+        return self.force_n if self.kind == "force_spike" else self.duration_s if self.kind in _TIMED else None
 
     def spike_n(self) -> float:
-        return self.magnitude if self.magnitude is not None else DEFAULT_SPIKE_N
+        return self.force_n if self.force_n is not None else DEFAULT_SPIKE_N
+
+    def twin_problem(self) -> str | None:
+        """Why the digital twin cannot inject this fault (None: it can)."""
+        if self.kind not in FAULT_KINDS:
+            return f"fault {self.kind}: the fake UR controller's; the twin injects {', '.join(FAULT_KINDS)}"
+        if self.during is not None:
+            return f"fault {self.kind}: 'during' is the fake UR controller's; the twin fires in a state"
+        if self.duration_s is not None and self.kind not in _TIMED:
+            return f"fault {self.kind}: takes no duration_s on the twin"
+        if self.force_n is not None and self.force_n <= 0:
+            return f"fault {self.kind}: force_n must be greater than 0"
+        return None
+
+    def controller_problem(self) -> str | None:
+        """Why the fake UR controller cannot inject this fault (None: it can)."""
+        if self.kind not in CONTROLLER_FAULT_KINDS:
+            return f"fault {self.kind}: the twin's; the fake UR controller injects {', '.join(CONTROLLER_FAULT_KINDS)}"
+        if self.state is not None:
+            return f"fault {self.kind}: the fake UR controller knows no mission states (state {self.state!r})"
+        return None
+
+
+def twin_faults(faults: list[FaultSpec]) -> list[FaultSpec]:
+    """``faults``, or ValueError naming the first the twin cannot inject (a pydantic validator)."""
+    for f in faults:
+        problem = f.twin_problem()
+        if problem:
+            raise ValueError(problem)
+    return faults
+
+
+def controller_faults(faults: list[FaultSpec]) -> list[FaultSpec]:
+    """``faults``, or ValueError naming the first the fake UR controller cannot inject."""
+    for f in faults:
+        problem = f.controller_problem()
+        if problem:
+            raise ValueError(problem)
+    return faults
 
 
 _FAULT_RE = re.compile(
@@ -69,15 +144,12 @@ def parse_fault(text: str) -> FaultSpec:
             f"bad fault {text!r}: expected KIND[@STATE][+AT_S][=MAGNITUDE], KIND one of {', '.join(FAULT_KINDS)}"
         )
     kind = m["kind"]
-    if kind not in FAULT_KINDS:
+    if kind not in FAULT_KINDS:  # the twin's: this is the mission form
         raise ValueError(f"bad fault {text!r}: unknown kind {kind!r}, expected one of {', '.join(FAULT_KINDS)}")
     state = None if m["state"] in (None, "*") else m["state"]
     try:
-        return FaultSpec(
-            kind=kind,  # type: ignore[arg-type]
-            state=state,
-            at_s=float(m["at"]) if m["at"] else 0.0,
-            magnitude=float(m["mag"]) if m["mag"] else None,
+        return FaultSpec.model_validate(
+            {"kind": kind, "state": state, "at_s": float(m["at"]) if m["at"] else 0.0, "magnitude": float(m["mag"]) if m["mag"] else None}
         )
     except ValueError as exc:  # pydantic's ValidationError is a ValueError
         first = exc.errors()[0]["msg"] if hasattr(exc, "errors") else str(exc)
@@ -117,7 +189,7 @@ class FaultSchedule:
                 continue
             if t_s < start:
                 continue
-            if f.kind in _TIMED and f.magnitude is not None and t_s >= start + f.magnitude:
+            if f.kind in _TIMED and f.duration_s is not None and t_s >= start + f.duration_s:
                 continue
             return f
         return None

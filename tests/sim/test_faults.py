@@ -240,3 +240,22 @@ def test_no_body_shows_an_empty_table():
     d_body = np.percentile(with_body.depth_mm[with_body.depth_mm > 0], 5)
     d_empty = np.percentile(empty.depth_mm[empty.depth_mm > 0], 5)
     assert d_empty == pytest.approx(441.0, abs=15.0) and d_empty - d_body > 120.0
+
+
+def test_one_fault_model_serves_the_twin_and_the_fake_controller():
+    from liverfsm.drivers.sim.backend import SimSettings
+    from liverfsm.drivers.sim.fake_ur import FakeURParams
+
+    spike = FaultSpec.model_validate({"kind": "force_spike", "state": "Contact", "magnitude": 60})
+    assert (spike.force_n, spike.magnitude, spike.spike_n()) == (60, 60, 60)
+    freeze = parse_fault("frame_freeze@Acquire=2")
+    assert (freeze.duration_s, freeze.magnitude) == (2.0, 2.0)
+    with pytest.raises(ValidationError, match="the fake UR controller's"):
+        SimSettings(faults=[{"kind": "drop", "at_s": 1.0}])
+    with pytest.raises(ValidationError, match="'during' is the fake UR controller's"):
+        SimSettings(faults=[{"kind": "force_spike", "during": "servo"}])
+    with pytest.raises(ValidationError, match="knows no mission states"):
+        FakeURParams(host="127.0.0.9", faults=[{"kind": "force_spike", "state": "Contact"}])
+    with pytest.raises(ValidationError, match="the twin's"):
+        FakeURParams(host="127.0.0.9", faults=[{"kind": "no_body"}])
+    assert FakeURParams(host="127.0.0.9", faults=[{"kind": "drop", "duration_s": 0.5}]).faults[0].duration_s == 0.5
