@@ -22,7 +22,8 @@ from liverfsm.drivers.hardware import HardwareSettings
 from liverfsm.drivers.sim.backend import SimRig, make_sim_rig
 from liverfsm.drivers.twin_sensors import TwinCameraSettings, TwinProbeSettings, TwinSpec, twin_spec_of
 from liverfsm.drivers.realsense import CameraError, RealSenseCamera
-from liverfsm.drivers.ur5e import DASHBOARD_PORT, RobotConnectionError, probe_controller
+from liverfsm.drivers.ur5e import RobotConnectionError, probe_controller
+from liverfsm.drivers.ur_protocol import DASHBOARD_PORT
 from liverfsm.drivers.video_probe import ProbeError, VideoProbe
 
 Check = Literal["reachable", "streaming", "calibrated"]

@@ -32,484 +32,45 @@ Safety comes first in the design:
   state, which finds ``SafetyStatus.link_lost`` and reports that it has no arm to move.
   The receive interface's getters only read ur_rtde's last received state and are called
   directly.
+
+The driver is split by concept: drivers/ur5e_connection.py reaches the controller and owns
+the link (settings, :func:`probe_controller`, bounded calls, stops), drivers/ur5e_monitor.py
+runs the monitor thread, and this module's :class:`UR5eRobot` adds the motions. The
+protocol's ports and bits are drivers/ur_protocol.py's.
 """
 
 from __future__ import annotations
 
-import logging
 import math
-import socket
-import struct
-import threading
 import time
-from dataclasses import dataclass
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 
-from liverfsm.cancel import CancelReason, CancelScope, Cancelled
-from liverfsm.clock import Clock, WallClock
-from liverfsm.drivers.base import Calibration, ForceHold, ProtectiveStop, RobotTick, SafetyStatus
+from liverfsm.cancel import CancelReason, Cancelled
+from liverfsm.drivers.base import ForceHold
 from liverfsm.drivers.bounded_call import BoundedCaller, CallTimeout
 from liverfsm.drivers.safety import SAFETY_CAPS
-from liverfsm.drivers.sim.trajectory import linear_path_length_mm, linear_profile, trapezoid_duration_s
+from liverfsm.drivers.trajectory import linear_path_length_mm, linear_profile, trapezoid_duration_s
+from liverfsm.drivers.ur5e_connection import (
+    Link,
+    ReactionRecord,
+    ReconnectPolicy,
+    RobotConnectionError,
+    UR5eSettings,
+    log,
+    probe_controller,
+)
+from liverfsm.drivers.ur5e_monitor import UR5eMonitor
 from liverfsm.geometry import T_from_ur_pose, checked_pose, rotvec_from_matrix, ur_pose_from_T
-from liverfsm.watchdog import Trip, Watchdogs
 
-log = logging.getLogger(__name__)
-
-RTDE_PORT = 30004
-DASHBOARD_PORT = 29999
-SCRIPT_PORT = 30003
-SAFETY_BIT_PROTECTIVE = 2
-SAFETY_BITS_EMERGENCY = (5, 6, 7)
+__all__ = ["ReactionRecord", "ReconnectPolicy", "RobotConnectionError", "UR5eRobot", "UR5eSettings", "probe_controller", "rotation_error_rad"]
 
 
-class RobotConnectionError(RuntimeError):
-    """The controller cannot be reached, stopped answering, or the link was lost."""
-
-
-class ReconnectPolicy(BaseModel):
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    attempts: int = Field(0, ge=0, description="reconnects tried at the next robot call after a lost link (0: none)")
-    backoff_s: float = Field(1.0, ge=0, description="wait before each reconnect attempt")
-
-
-class UR5eSettings(BaseModel):
-    """How to reach and drive the arm; speeds are caps, a state asks for less."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    host: str = Field(..., description="controller address (from the mission's drivers.robot.host)")
-    connect_timeout_s: float = Field(2.0, gt=0, description="each port must answer within this")
-    rtde_frequency_hz: float = Field(500.0, gt=0, le=500, description="RTDE output rate (e-Series: 500 Hz)")
-    max_speed_mm_s: float = Field(250.0, gt=0, description="fastest TCP speed a move may ask for")
-    max_accel_mm_s2: float = Field(1500.0, gt=0, description="largest TCP acceleration a move may ask for")
-    stop_decel_mm_s2: float = Field(3000.0, gt=0, description="deceleration of stop() and of a watchdog stop")
-    contact_accel_mm_s2: float = Field(100.0, gt=0, description="acceleration of move_until_contact")
-    move_timeout_margin_s: float = Field(3.0, gt=0, description="a move may overrun its planned duration by this")
-    goal_tolerance_mm: float = Field(0.5, gt=0, description="a finished move must end this close to its goal")
-    controller_watchdog_hz: float | None = Field(
-        10.0, gt=0, description="controller stops the program when not kicked at this rate (None: off)"
-    )
-    monitor_poll_s: float = Field(
-        0.0002, gt=0, le=0.002, description="how often the monitor thread looks for a new controller state"
-    )
-    force_filter_s: float = Field(0.01, gt=0, description="low-pass time constant of the contact detector")
-    in_contact_n: float = Field(2.0, gt=0, description="force norm above which a tick counts as in contact")
-    admittance_period_ticks: int = Field(5, ge=1, description="force hold: one admittance update per this many ticks")
-    hold_settle_s: float = Field(1.0, ge=0, description="force hold: longest correction at the goal")
-    command_timeout_s: float = Field(
-        0.5, gt=0, description="a control command must return within this (real-time ones take microseconds); past it the link is lost"
-    )
-    script_start_timeout_s: float = Field(6.0, gt=0, description="re-uploading the control script must finish within this")
-    state_timeout_s: float | None = Field(
-        0.1, gt=0, description="no new controller state for this long: the link is lost (None: only a closed socket counts)"
-    )
-    disconnect_timeout_s: float = Field(2.0, gt=0, description="each interface's disconnect (about 0.5 s) must return within this")
-    reconnect: ReconnectPolicy = Field(default_factory=ReconnectPolicy)
-
-
-def probe_controller(host: str, timeout_s: float) -> None:
-    """Check within ``timeout_s`` per port that a UR controller answers at ``host``.
-
-    The dashboard must greet, the RTDE port must answer a protocol-version request and the
-    script port must accept. Raises :class:`RobotConnectionError` with what failed; this is
-    what keeps ur_rtde's constructors from hanging on a silent peer.
-    """
-    try:
-        with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as s:
-            s.settimeout(timeout_s)
-            greeting = s.recv(256)
-            if not greeting:
-                raise RobotConnectionError(f"dashboard server at {host}:{DASHBOARD_PORT} closed without a greeting")
-        with socket.create_connection((host, RTDE_PORT), timeout=timeout_s) as s:
-            s.settimeout(timeout_s)
-            s.sendall(struct.pack(">HBH", 5, ord("V"), 2))
-            reply = b""
-            while len(reply) < 4:
-                chunk = s.recv(16)
-                if not chunk:
-                    raise RobotConnectionError(f"RTDE server at {host}:{RTDE_PORT} closed during the handshake")
-                reply += chunk
-            if reply[2] != ord("V") or reply[3] != 1:
-                raise RobotConnectionError(f"RTDE server at {host}:{RTDE_PORT} refused protocol version 2")
-        with socket.create_connection((host, SCRIPT_PORT), timeout=timeout_s):
-            pass
-    except RobotConnectionError:
-        raise
-    except socket.timeout:
-        raise RobotConnectionError(f"UR controller at {host} did not answer within {timeout_s:g} s") from None
-    except OSError as e:
-        raise RobotConnectionError(f"UR controller at {host} is not reachable: {e.strerror or e}") from None
-
-
-@dataclass(slots=True)
-class _State:
-    """The newest controller state the monitor thread saw (replaced whole, never mutated)."""
-
-    t_mono: float
-    timestamp: float
-    T: np.ndarray
-    force: np.ndarray  # (3,) N, base frame, zeroed on the controller
-    speed_mm_s: float
-    safety_bits: int
-
-
-@dataclass
-class ReactionRecord:
-    """One watchdog stop: when the trip was seen and when the stop command went out (monotonic)."""
-
-    trip: Trip
-    trip_mono: float
-    trip_timestamp: float = float("nan")  # the controller's timestamp of the state that tripped
-    stop_sent_mono: float = float("nan")
-    stop_done_mono: float = float("nan")
-
-
-@dataclass
-class _Deadline:
-    """A time limit on the controller's clock (its RTDE timestamps), with a wall-clock backstop.
-
-    On a real controller the two clocks run together. A simulated controller on a busy
-    machine runs slower than the wall clock, and a move then takes longer in wall time
-    without being late; the wall backstop (``wall_factor`` times the limit) still ends a
-    wait on a controller whose clock stopped.
-    """
-
-    start_timestamp: float
-    start_mono: float
-    seconds: float
-    wall_factor: float = 4.0
-
-    def expired(self, state: _State) -> bool:
-        return (
-            state.timestamp - self.start_timestamp > self.seconds
-            or time.monotonic() - self.start_mono > self.wall_factor * self.seconds
-        )
-
-    def elapsed_s(self, state: _State) -> float:
-        """Controller seconds since the start."""
-        return state.timestamp - self.start_timestamp
-
-
-@dataclass
-class _Link:
-    receive: object
-    control: object
-    calls: BoundedCaller  # every control-interface call runs here, bounded
-
-
-class UR5eRobot:
-    """:class:`liverfsm.drivers.base.Robot` on ur_rtde (receive, control and IO interfaces)."""
-
-    def __init__(
-        self,
-        settings: UR5eSettings,
-        scope: CancelScope,
-        watchdogs: Watchdogs | None = None,
-        calibration: Calibration | None = None,
-        clock: Clock | None = None,
-    ) -> None:
-        self.settings = settings
-        self.scope = scope
-        self.watchdogs = watchdogs
-        self.calibration = calibration or Calibration()
-        self.clock: Clock = clock or WallClock()
-        self.reactions: list[ReactionRecord] = []
-        self._cmd_lock = threading.Lock()
-        self._link: _Link | None = None
-        self._lost: str | None = None
-        self._halted = False
-        self._mode = "idle"  # idle | move | servo | speed
-        self._state: _State | None = None
-        self._state_event = threading.Event()
-        self._filtered = np.zeros(3)
-        self._alpha = min(1.0, (1.0 / settings.rtde_frequency_hz) / settings.force_filter_s)
-        self._tick_watchdogs = True
-        self._contact_trigger: tuple[np.ndarray, float] | None = None  # move_until_contact: (direction, N)
-        self._contact_hit = threading.Event()
-        self._stop_thread = threading.Event()
-        self._thread: threading.Thread | None = None
-        self._period = 1.0 / settings.rtde_frequency_hz
-        self._ticks = 0
-        self._reconnects_left = settings.reconnect.attempts
-        self.program_restarts: list[str] = []  # why the control script was started again before a motion
-        self.max_monitor_gap_s = 0.0  # longest the monitor thread went between two of its cycles
-        self.max_state_gap_s = 0.0  # longest between two new controller states the monitor saw
-        self.lost_mono: float | None = None  # when the link was found lost (time.monotonic)
-
-    # -- connection -----------------------------------------------------------------------
-    def connect(self) -> None:
-        """Open the receive and control interfaces (after :func:`probe_controller`) and start monitoring."""
-        import rtde_control
-        import rtde_receive
-
-        host = self.settings.host
-        probe_controller(host, self.settings.connect_timeout_s)
-        hz = self.settings.rtde_frequency_hz
-        try:
-            receive = rtde_receive.RTDEReceiveInterface(
-                host,
-                hz,
-                ["timestamp", "actual_TCP_pose", "actual_TCP_speed", "actual_TCP_force", "safety_status_bits", "runtime_state"],
-            )
-            control = rtde_control.RTDEControlInterface(host, hz)
-        except RuntimeError as e:
-            raise RobotConnectionError(f"UR controller at {host}: {e}") from None
-        self._link = _Link(receive, control, BoundedCaller(f"ur5e-{host}"))
-        self._lost = None
-        self.lost_mono = None
-        self._halted = False
-        self._mode = "idle"
-        self._configure_program()
-        self._state = None
-        self._stop_thread.clear()
-        self._thread = threading.Thread(target=self._monitor, name=f"ur5e-monitor-{host}", daemon=True)
-        self._thread.start()
-        if not self._state_event.wait(max(1.0, 20 * self._period)):
-            raise RobotConnectionError(f"UR controller at {host} sends no state")
-
-    def _configure_program(self) -> None:
-        """After every program start: the probe tip as TCP, and the controller-side link watchdog."""
-        T_fp = np.asarray(self.calibration.T_flange_from_probe, dtype=float)
-        with self._cmd_lock:
-            if not self._control("setTcp", ur_pose_from_T(T_fp)):
-                raise RobotConnectionError("the controller refused set_tcp (is the control script running?)")
-            if self.settings.controller_watchdog_hz is not None:
-                self._control("setWatchdog", self.settings.controller_watchdog_hz)
-
-    def close(self) -> None:
-        """Stop the arm, the control script and the monitor, then disconnect (about 0.5 s per interface)."""
-        self._stop_thread.set()
-        if self._thread is not None:
-            self._thread.join(timeout=2.0)
-            self._thread = None
-            log.info(
-                "UR5e monitor: longest gap between cycles %.0f ms, between controller states %.0f ms",
-                1000 * self.max_monitor_gap_s,
-                1000 * self.max_state_gap_s,
-            )
-        link, self._link = self._link, None
-        if link is None:
-            return
-        try:
-            if link.control.isConnected() and self._lost is None:
-                with self._cmd_lock:
-                    self._control("stopL", self.settings.stop_decel_mm_s2 / 1000.0, False, link=link, timeout_s=self._stop_timeout_s())
-                    self._control("stopScript", link=link)
-        except (RuntimeError, RobotConnectionError) as e:
-            log.warning("stopping the UR control script failed: %s", e)
-        # a separate caller: the link's own may be stuck inside a call that never returns
-        closer = BoundedCaller(f"ur5e-{self.settings.host}-close")
-        for part in (link.control, link.receive):
-            if part is link.control and link.calls.stuck is not None:
-                log.warning("UR control interface left connected: %s", link.calls.stuck)
-                continue  # entering it again is not safe; the stuck call keeps it alive
-            if self._lost is not None:
-                # let the interface's own reader notice the dead socket first (<= its 2.5 s read
-                # deadline): disconnecting a socket it still thinks is open writes a pause into
-                # it, and the failure then recurs in the destructor, which aborts the process
-                deadline = time.monotonic() + 3.0
-                while part.isConnected() and time.monotonic() < deadline:
-                    time.sleep(0.01)
-            try:
-                closer.call(self.settings.disconnect_timeout_s, part.disconnect)
-            except CallTimeout as e:
-                log.warning("disconnect did not return: %s", e)
-                break  # the closer is stuck too
-            except RuntimeError as e:
-                log.warning("disconnect failed: %s", e)
-        closer.close()
-        link.calls.close()
-
-    def _require_link(self) -> _Link:
-        if self._link is None:
-            raise RobotConnectionError(f"not connected to the UR controller at {self.settings.host}")
-        return self._link
-
-    def _ensure_connected(self) -> _Link:
-        """A call after a lost link reconnects per the policy, or raises a clear error."""
-        if self._lost is not None:
-            reason = self._lost
-            while self._reconnects_left > 0:
-                self._reconnects_left -= 1
-                time.sleep(self.settings.reconnect.backoff_s)
-                try:
-                    self.close()
-                    self.connect()
-                    log.warning("reconnected to the UR controller at %s after: %s", self.settings.host, reason)
-                    return self._require_link()
-                except RobotConnectionError as e:
-                    reason = f"{reason}; reconnect failed: {e}"
-            raise RobotConnectionError(f"lost the connection to the UR controller at {self.settings.host}: {reason}")
-        return self._require_link()
-
-    @property
-    def connected(self) -> bool:
-        return self._link is not None and self._lost is None
-
-    # -- the monitor thread -----------------------------------------------------------------
-    def _monitor(self) -> None:
-        """Wait for each new controller state, run the watchdogs on it, then publish it.
-
-        The state is polled every ``monitor_poll_s`` (a fraction of the RTDE period) rather
-        than once per period, so a new state is seen within a fraction of a cycle; and the
-        watchdogs run before the state is published, so a motion thread woken by it cannot
-        hold the interpreter while a stop is due. Together these put a watchdog's stop into
-        the controller's next control cycle (``benchmarks/ur5e_watchdog_reaction.py``).
-        """
-        last_ts = -1.0
-        # kick the controller's watchdog by the clock, four times per its period: counting
-        # states instead stretches the kicks past the period when the state rate drops (a
-        # busy machine), and the controller then stops the program under a healthy client
-        hz = self.settings.controller_watchdog_hz
-        kick_period = 1.0 / (4.0 * hz) if hz else None
-        last_kick = time.monotonic()
-        last_cycle = time.monotonic()
-        poll_s = self.settings.monitor_poll_s
-        expected = time.monotonic()  # when the next controller state is due
-        last_new = time.monotonic()  # when the newest state arrived
-        state_timeout_s = self.settings.state_timeout_s
-        while not self._stop_thread.is_set():
-            now = time.monotonic()
-            self.max_monitor_gap_s = max(self.max_monitor_gap_s, now - last_cycle)
-            last_cycle = now
-            link = self._link
-            if link is None:
-                time.sleep(self._period)
-                continue
-            try:
-                if self._lost is not None or not (link.receive.isConnected() and link.control.isConnected()):
-                    self._mark_lost("the controller closed the RTDE connection")
-                    time.sleep(self._period)
-                    continue
-                if kick_period is not None and now - last_kick >= kick_period and self._kick(link):
-                    last_kick = time.monotonic()
-                ts = link.receive.getTimestamp()
-                if ts == last_ts:
-                    if state_timeout_s is not None and time.monotonic() - last_new > state_timeout_s:
-                        self._mark_lost(f"no controller state for {1000 * (time.monotonic() - last_new):.0f} ms")
-                        continue
-                    # sleep through most of the period, then look often near the state's due time
-                    time.sleep(max(poll_s, expected - 2.0 * poll_s - time.monotonic()))
-                    continue
-                last_ts = ts
-                t_new = time.monotonic()
-                self.max_state_gap_s = max(self.max_state_gap_s, t_new - last_new)
-                last_new = t_new
-                expected = t_new + self._period
-                state = _State(
-                    time.monotonic(),
-                    ts,
-                    T_from_ur_pose(link.receive.getActualTCPPose()),
-                    np.asarray(link.receive.getActualTCPForce()[:3], dtype=float),
-                    1000.0 * float(np.linalg.norm(link.receive.getActualTCPSpeed()[:3])),
-                    int(link.receive.getSafetyStatusBits()),
-                )
-            except RuntimeError as e:
-                self._mark_lost(f"reading the controller state failed: {e}")
-                time.sleep(self._period)
-                continue
-            if self.watchdogs is not None and self._tick_watchdogs:
-                f = state.force
-                tick = RobotTick(
-                    self.clock.now(), state.T[:3, 3].copy(), f, state.speed_mm_s, float(np.linalg.norm(f)) > self.settings.in_contact_n
-                )
-                trip = self.watchdogs.tick(tick)
-                if trip is not None:
-                    self._tick_watchdogs = False  # one trip per motion; the next motion re-arms
-                    if self.watchdogs.armed:
-                        record = ReactionRecord(trip, state.t_mono, state.timestamp)
-                        self.reactions.append(record)
-                        self._halt(record)
-            self._filtered += self._alpha * (state.force - self._filtered)
-            trigger = self._contact_trigger
-            if trigger is not None and float(self._filtered @ -trigger[0]) >= trigger[1]:
-                # contact found: stop from here, as the watchdogs do, not after the motion thread wakes
-                self._contact_trigger = None
-                self._contact_hit.set()
-                self._halt()
-            self._state = state
-            self._state_event.set()
-            self._ticks += 1
-
-    def _kick(self, link: _Link) -> bool:
-        """Kick the controller-side watchdog unless a command holds the link (it kicks too); True when sent."""
-        if not self._cmd_lock.acquire(blocking=False):
-            return False
-        try:
-            self._control("kickWatchdog", link=link)
-        except (RuntimeError, RobotConnectionError):
-            return False
-        finally:
-            self._cmd_lock.release()
-        return True
-
-    def _mark_lost(self, reason: str) -> None:
-        """The link is gone: remember why, wake every poll and every call waiting on the controller."""
-        if self._lost is None:
-            self._lost = reason
-            self.lost_mono = time.monotonic()
-            log.error("UR controller at %s: %s", self.settings.host, reason)
-        link = self._link
-        if link is not None:
-            link.calls.abandon(f"link lost: {self._lost}")
-        self._state_event.set()
-
-    def _control(self, name: str, *args: object, link: _Link | None = None, timeout_s: float | None = None) -> object:
-        """One control-interface call on the link's bounded caller; a call past its bound or failing loses the link.
-
-        ur_rtde raises RuntimeError from a call only when its link broke (it reconnects
-        inside the call and that failed), so both count as a lost link.
-        """
-        link = link or self._require_link()
-        try:
-            return link.calls.call(timeout_s or self.settings.command_timeout_s, getattr(link.control, name), *args)
-        except (CallTimeout, RuntimeError) as e:
-            self._mark_lost(f"{name}: {e}")
-            raise RobotConnectionError(f"lost the connection to the UR controller at {self.settings.host}: {self._lost}") from None
-
-    def _stop_timeout_s(self) -> float:
-        """A blocking stop returns once the arm stands: the command's bound plus braking from the top speed."""
-        return self.settings.command_timeout_s + self.settings.max_speed_mm_s / self.settings.stop_decel_mm_s2
-
-    def _stop_quietly(self, name: str) -> None:
-        """End a motion's stream in its ``finally``; a lost link is already what the motion raises."""
-        with self._cmd_lock:
-            if self._link is not None and self._lost is None:
-                try:
-                    self._control(name, self.settings.stop_decel_mm_s2 / 1000.0, timeout_s=self._stop_timeout_s())
-                except RobotConnectionError:
-                    pass
-            self._mode = "idle"
-
-    def _halt(self, record: ReactionRecord | None = None) -> None:
-        """Stop whatever moves, from any thread; later sends of the running motion are refused."""
-        link = self._link
-        with self._cmd_lock:
-            self._halted = True
-            if record is not None:
-                record.stop_sent_mono = time.monotonic()
-            if link is None or self._lost is not None:
-                return
-            a = self.settings.stop_decel_mm_s2 / 1000.0
-            try:
-                if self._mode == "servo":
-                    self._control("servoStop", a, link=link, timeout_s=self._stop_timeout_s())
-                elif self._mode == "speed":
-                    self._control("speedStop", a, link=link, timeout_s=self._stop_timeout_s())
-                else:
-                    self._control("stopL", a, False, link=link, timeout_s=self._stop_timeout_s())
-            except RobotConnectionError:
-                pass  # the link is marked lost; the controller's RTDE watchdog stops the arm
-            self._mode = "idle"
-            if record is not None:
-                record.stop_done_mono = time.monotonic()
+class UR5eRobot(UR5eMonitor):
+    """:class:`liverfsm.drivers.base.Robot` on ur_rtde (receive and control interfaces)."""
 
     # -- helpers for the motion calls -------------------------------------------------------------
-    def _begin(self) -> _Link:
+    def _begin(self) -> Link:
         link = self._ensure_connected()
         self.scope.check()
         self._raise_if_unsafe()
@@ -533,7 +94,7 @@ class UR5eRobot:
             self._check_link()
             raise RobotConnectionError(f"the controller refused {fn_name} (control script not running?)")
 
-    def _ensure_program(self, link: _Link) -> None:
+    def _ensure_program(self, link: Link) -> None:
         """Start the control script again if the controller stopped it while the arm stood still.
 
         The controller's RTDE watchdog stops the program when the client misses its kicks:
@@ -556,7 +117,7 @@ class UR5eRobot:
         self._configure_program()
         self.program_restarts.append(reason)
 
-    def _check_program(self, link: _Link, motion: str) -> None:
+    def _check_program(self, link: Link, motion: str) -> None:
         """A program the controller stopped mid-motion (watchdog, dashboard) ends the motion now.
 
         Its output registers keep their last values, so the async-progress flag alone would
@@ -566,41 +127,6 @@ class UR5eRobot:
             self._mode = "idle"
             self._raise_if_unsafe()
             raise RobotConnectionError(f"UR controller at {self.settings.host} stopped the control script during {motion}")
-
-    def _check_link(self) -> None:
-        if self._lost is not None:
-            raise RobotConnectionError(f"lost the connection to the UR controller at {self.settings.host}: {self._lost}")
-
-    def _raise_if_unsafe(self) -> None:
-        status = self.safety_status()
-        if status.protective_stop:
-            raise ProtectiveStop(status.detail)
-        if status.emergency_stop:
-            raise ProtectiveStop(status.detail)
-
-    def _poll(self) -> _State:
-        """Wait for the next controller state; raise on cancel, protective stop or a lost link."""
-        self._state_event.clear()
-        self._state_event.wait(4 * self._period)
-        try:
-            self.scope.check()
-        except Cancelled:
-            if not self._halted:
-                self._halt()
-            raise
-        self._check_link()
-        state = self._state
-        if state is None:
-            raise RobotConnectionError(f"UR controller at {self.settings.host} sends no state")
-        if state.safety_bits & (1 << SAFETY_BIT_PROTECTIVE) or any(state.safety_bits & (1 << b) for b in SAFETY_BITS_EMERGENCY):
-            self._mode = "idle"
-            raise ProtectiveStop(self.safety_status().detail)
-        return state
-
-    def _deadline(self, seconds: float) -> _Deadline:
-        """A limit of ``seconds`` from the newest controller state (see :class:`_Deadline`)."""
-        state = self._state
-        return _Deadline(state.timestamp if state is not None else 0.0, time.monotonic(), seconds)
 
     def _check_motion(self, speed_mm_s: float, accel_mm_s2: float) -> None:
         s = self.settings
@@ -763,31 +289,6 @@ class UR5eRobot:
 
     sleep = settle
 
-    def safety_status(self) -> SafetyStatus:
-        """The controller's safety bits (as last received) and the link: ``link_lost`` once no reconnect is left."""
-        link = self._link
-        gone = self._lost is not None and self._reconnects_left == 0
-        if link is None:
-            detail = f"not connected to {self.settings.host}" + (f"; link lost: {self._lost}" if self._lost else "")
-            return SafetyStatus(normal=False, link_lost=gone, detail=detail)
-        bits = int(link.receive.getSafetyStatusBits())
-        pstop = bool(bits & (1 << SAFETY_BIT_PROTECTIVE))
-        estop = any(bits & (1 << b) for b in SAFETY_BITS_EMERGENCY)
-        detail = ""
-        if pstop:
-            detail = "protective stop latched on the UR controller"
-        if estop:
-            detail = "emergency stop on the UR controller"
-        if self._lost is not None:
-            detail = (detail + "; " if detail else "") + f"link lost: {self._lost}"
-        return SafetyStatus(
-            normal=not (pstop or estop) and self._lost is None,
-            protective_stop=pstop,
-            emergency_stop=estop,
-            link_lost=gone,
-            detail=detail,
-        )
-
     def unlock_protective_stop(self) -> bool:
         """Unlock through the dashboard, restart the control script and restore the TCP; True when normal."""
         import dashboard_client
@@ -822,10 +323,6 @@ class UR5eRobot:
             time.sleep(self._period)
         self._configure_program()
         return self.safety_status().normal
-
-    def _poll_raw(self) -> None:
-        self._state_event.clear()
-        self._state_event.wait(4 * self._period)
 
 
 def rotation_error_rad(T_a: np.ndarray, T_b: np.ndarray) -> float:

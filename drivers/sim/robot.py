@@ -32,7 +32,7 @@ from liverfsm.drivers.base import ForceHold, ProtectiveStop, RobotTick, SafetySt
 from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S, SAFETY_CAPS, SafetyCaps
 from liverfsm.drivers.sim.deformation import DragParams, steady_drag_mm
 from liverfsm.drivers.sim.motion import SlipDetector
-from liverfsm.drivers.sim.trajectory import linear_path_length_mm, trapezoid_arc_mm
+from liverfsm.drivers.trajectory import linear_path_length_mm, trapezoid_arc_mm
 from liverfsm.geometry import checked_pose, invert, matrix_from_rotvec, rotvec_from_matrix
 from liverfsm.watchdog import Watchdogs
 

@@ -13,7 +13,7 @@ from liverfsm.clock import VirtualClock
 from liverfsm.drivers.base import ForceHold, ProtectiveStop
 from liverfsm.drivers.monitors import ForceLimit, ForceLimitParams
 from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot, tissue_force_n
-from liverfsm.drivers.sim.trajectory import linear_profile, trapezoid_arc_mm, trapezoid_duration_s
+from liverfsm.drivers.trajectory import linear_profile, trapezoid_arc_mm, trapezoid_duration_s
 from liverfsm.geometry import probe_down_pose, rot_x, make_T
 from liverfsm.watchdog import Watchdogs
 
