@@ -22,7 +22,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from liverfsm.cancel import CancelScope
 from liverfsm.clock import Clock
 from liverfsm.drivers.base import Calibration, Robot
-from liverfsm.drivers.sim.backend import SimCamera, SimProbe, SimSettings, make_sim_rig
+from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
+from liverfsm.drivers.sim.sensors import SimCamera, SimProbe
 from liverfsm.drivers.sim.faults import FaultSchedule
 from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES, ProfileName
 from liverfsm.drivers.sim.world import SimWorld
