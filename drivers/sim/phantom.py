@@ -20,53 +20,29 @@ from __future__ import annotations
 import functools
 import json
 from dataclasses import dataclass, field
-from enum import IntEnum
 from pathlib import Path
 
 import numpy as np
 import SimpleITK as sitk
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel
 
-from liverfsm.drivers.sim.vessels import Tube, TreeParams, grow_branch, grow_tree, paint_tubes, tube_distance_mm
+from liverfsm.drivers.sim.phantom_anatomy import (
+    Ellipsoid,
+    HVLabel,
+    LiverShape,
+    PhantomSpec,
+    Range,
+    Tissue,
+    body_surface_z,
+)
+from liverfsm.drivers.sim.phantom_build import build_anatomy
+from liverfsm.drivers.sim.vessels import Tube, tube_distance_mm
+
+__all__ = [
+    "Ellipsoid", "HVLabel", "LiverShape", "Phantom", "PhantomFiles", "PhantomSpec", "Range", "Tissue", "TissueVolume",
+    "body_surface_z", "make_phantom", "write_phantom",
+]  # fmt: skip
 from liverfsm.geometry import apply, invert, make_T
-
-Range = tuple[float, float]
-
-
-class HVLabel(IntEnum):
-    """Values of the HV annotation (``hv_label.nii.gz``)."""
-
-    NONE = 0
-    IVC = 1
-    RHV = 2
-    MHV = 3
-    LHV = 4
-    PORTAL = 5
-
-
-class Tissue(IntEnum):
-    """Codes of the tissue volume and of the ultrasound's label frames.
-
-    Lumen codes 1-5 equal :class:`HVLabel`, so ``label == HVLabel.MHV`` works on both.
-    ``GEL`` only appears in ultrasound label frames: the coupling layer between the probe
-    face and the skin.
-    """
-
-    AIR = 0
-    IVC = 1
-    RHV = 2
-    MHV = 3
-    LHV = 4
-    PORTAL = 5
-    LIVER = 6
-    BODY = 7
-    FAT = 8
-    VESSEL_WALL = 9
-    PORTAL_WALL = 10
-    BONE = 11
-    AORTA = 12
-    GEL = 13
-
 
 # CT numbers per tissue (contrast-enhanced, portal-venous phase: veins brighter than liver).
 HU_BY_TISSUE: dict[Tissue, float] = {
@@ -85,44 +61,6 @@ HU_BY_TISSUE: dict[Tissue, float] = {
     Tissue.AORTA: 190.0,
     Tissue.GEL: 0.0,
 }
-
-
-class PhantomSpec(BaseModel):
-    """Size of the build and the ranges the seed draws the anatomy from (mm)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
-
-    length_mm: float = Field(300.0, gt=100, description="body length along x (inferior-superior)")
-    width_mm: float = Field(260.0, gt=100, description="body width along y (left-right)")
-    height_mm: float = Field(170.0, gt=80, description="body height above the table at the centre line")
-    section_exponent: float = Field(2.4, ge=1.5, le=6.0, description="superellipse exponent of the cross-section")
-    end_taper: float = Field(0.06, ge=0, lt=0.5, description="relative height loss at the body's ends")
-    ct_spacing_mm: float = Field(0.8, gt=0.2, le=3.0, description="isotropic CT voxel size")
-    ct_margin_mm: float = Field(6.0, ge=0, description="air around the body in the CT")
-    ct_noise_hu: float = Field(12.0, ge=0, description="std of the CT's Gaussian noise")
-    annotation_ivc_margin_mm: float | None = Field(
-        80.0,
-        gt=0,
-        description="the CT annotation keeps the IVC only this far inferior and superior of the confluence (None: whole)",
-    )
-    fat_mm: Range = Field((8.0, 14.0), description="subcutaneous fat thickness")
-    liver_depth_min_mm: float = Field(16.0, ge=0, description="abdominal wall in front of the liver")
-    confluence_x_mm: Range = Field((-35.0, -15.0), description="x of the HV confluence (inferior of the dome)")
-    dome_above_confluence_mm: Range = Field((28.0, 40.0), description="how far the dome lies superior of it")
-    ivc_y_mm: Range = Field((-24.0, -12.0), description="IVC centre, right of the midline")
-    ivc_z_mm: Range = Field((56.0, 68.0), description="IVC centre above the table")
-    ivc_radius_mm: Range = Field((10.0, 12.0))
-    hv_trunk_radius_mm: Range = Field((4.0, 6.0))
-    hv_trunk_length_mm: Range = Field((38.0, 55.0))
-    hv_generations: tuple[int, int] = Field((2, 3), description="branching generations below each trunk")
-    portal_trunk_radius_mm: Range = Field((5.5, 7.0))
-    portal_wall_mm: float = Field(1.8, gt=0, description="echogenic portal wall thickness")
-    vessel_wall_mm: float = Field(0.8, gt=0, description="thin HV/IVC wall thickness")
-    liver_scale: Range = Field((0.92, 1.08))
-    spine_z_mm: Range = Field((24.0, 32.0), description="vertebral body centre above the table")
-    ribs_per_side: int = Field(5, ge=0, le=12)
-    rib_radius_mm: float = Field(4.5, gt=0)
-    rib_spacing_mm: Range = Field((24.0, 30.0))
 
 
 @dataclass(slots=True)
@@ -146,37 +84,6 @@ class TissueVolume:
         out = self.labels.reshape(-1)[flat]
         out[~ok] = Tissue.AIR
         return out
-
-
-@dataclass(slots=True)
-class Ellipsoid:
-    centre: np.ndarray
-    radii: np.ndarray
-
-
-@dataclass(slots=True)
-class LiverShape:
-    """Smooth union of ellipsoids with a low-frequency wobble: an implicit liver (mm, < 0 inside)."""
-
-    lobes: list[Ellipsoid]
-    wobble: list[tuple[float, np.ndarray, np.ndarray]]  # (amplitude mm, wavenumbers (3,), phases (3,))
-    blend_mm: float = 8.0
-
-    def field(self, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Approximate signed distance (mm) at broadcastable coordinates."""
-        vals = []
-        for e in self.lobes:
-            q = ((x - e.centre[0]) / e.radii[0]) ** 2 + ((y - e.centre[1]) / e.radii[1]) ** 2
-            q = q + ((z - e.centre[2]) / e.radii[2]) ** 2
-            vals.append((np.sqrt(q) - 1.0) * float(e.radii.mean()))
-        k = self.blend_mm
-        acc = np.exp(-vals[0] / k)
-        for v in vals[1:]:
-            acc = acc + np.exp(-v / k)
-        f = -k * np.log(acc)
-        for amp, kw, ph in self.wobble:
-            f = f + amp * np.sin(kw[0] * x + ph[0]) * np.sin(kw[1] * y + ph[1]) * np.sin(kw[2] * z + ph[2])
-        return f
 
 
 @dataclass
@@ -340,209 +247,23 @@ class Phantom:
         return self.tissue.origin_mm + idx.mean(axis=0) * s
 
 
-# ---------------------------------------------------------------------------------------
-# building
-
-
-def body_surface_z(spec: PhantomSpec, x_mm: np.ndarray, y_mm: np.ndarray) -> np.ndarray:
-    """Superellipse cross-section, slightly lower toward the body's ends; NaN off the body."""
-    x = np.asarray(x_mm, dtype=float)
-    y = np.asarray(y_mm, dtype=float)
-    half_l = spec.length_mm / 2
-    u = (x / half_l) ** 2
-    height = spec.height_mm * (1.0 - spec.end_taper * u)
-    half_w = spec.width_mm / 2 * (1.0 - 0.5 * spec.end_taper * u)
-    r = np.abs(y) / half_w
-    n = spec.section_exponent
-    with np.errstate(invalid="ignore"):
-        z = height * np.power(np.clip(1.0 - r**n, 0.0, None), 1.0 / n)
-    return np.where((np.abs(x) <= half_l) & (r < 1.0), z, np.nan)
-
-
-def _uniform(rng: np.random.Generator, r: Range) -> float:
-    return float(rng.uniform(r[0], r[1]))
-
-
-def _unit(v: list[float] | np.ndarray) -> np.ndarray:
-    a = np.asarray(v, dtype=float)
-    return a / np.linalg.norm(a)
-
-
-def _ribs(spec: PhantomSpec, rng: np.random.Generator, x_limit: float) -> list[Tube]:
-    """Ribs as oblique arcs just under the skin of the flanks, descending anteriorly."""
-    n = spec.section_exponent
-    a, h = spec.width_mm / 2, spec.height_mm
-    depth = 11.0 + spec.rib_radius_mm
-    tubes: list[Tube] = []
-    for side in (-1.0, 1.0):
-        x0 = -spec.length_mm / 2 + rng.uniform(8.0, 22.0)
-        for _ in range(spec.ribs_per_side):
-            if x0 > x_limit:
-                break
-            phi_top = np.deg2rad(rng.uniform(68.0, 78.0))
-            phis = np.linspace(np.deg2rad(15.0), phi_top, 14)
-            # superellipse points of the cross-section, then inward along the normal
-            yy = a * np.cos(phis) ** (2.0 / n)
-            zz = h * np.sin(phis) ** (2.0 / n)
-            ty, tz = np.gradient(yy), np.gradient(zz)
-            nrm = np.hypot(ty, tz)
-            ny_, nz_ = -tz / nrm, ty / nrm  # inward normal (toward the centre)
-            yy, zz = yy + depth * ny_, zz + depth * nz_
-            travel = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(yy), np.diff(zz)))])
-            xx = x0 + 0.35 * travel
-            pts = np.stack([xx, side * yy, zz], axis=1)
-            tubes.append(Tube(points=pts, radii=np.full(len(pts), spec.rib_radius_mm)))
-            x0 += _uniform(rng, spec.rib_spacing_mm)
-    return tubes
-
-
 @functools.lru_cache(maxsize=4)
 def make_phantom(seed: int, spec: PhantomSpec | None = None) -> Phantom:
-    """Build (or fetch from the in-process cache) the phantom of ``seed``."""
+    """Build (or fetch from the in-process cache) the phantom of ``seed`` (drivers/sim/phantom_build.py)."""
     spec = spec or PhantomSpec()
-    rng = np.random.default_rng([int(seed), 1977])
-    s = spec.ct_spacing_mm
-    m = spec.ct_margin_mm
-    lo = np.array([-spec.length_mm / 2 - m, -spec.width_mm / 2 - m, -m])
-    hi = np.array([spec.length_mm / 2 + m, spec.width_mm / 2 + m, spec.height_mm + m])
-    shape = tuple(int(v) for v in np.ceil((hi - lo) / s).astype(int) + 1)
-    xs, ys, zs = (lo[i] + s * np.arange(shape[i]) for i in range(3))
-    vol = np.zeros(shape, dtype=np.uint8)
-
-    # body and subcutaneous fat from the heightfield
-    top = body_surface_z(spec, xs[:, None], ys[None, :])
-    top = np.nan_to_num(top, nan=-1.0).astype(np.float32)
-    zz = zs.astype(np.float32)[None, None, :]
-    body = (zz < top[:, :, None]) & (zz >= 0)
-    fat_mm = _uniform(rng, spec.fat_mm)
-    vol[body] = Tissue.BODY
-    vol[body & (zz > top[:, :, None] - fat_mm)] = Tissue.FAT
-
-    # anatomy draws
-    x_c = _uniform(rng, spec.confluence_x_mm)
-    dome = _uniform(rng, spec.dome_above_confluence_mm)
-    ivc_y, ivc_z = _uniform(rng, spec.ivc_y_mm), _uniform(rng, spec.ivc_z_mm)
-    ivc_r = _uniform(rng, spec.ivc_radius_mm)
-    sc = _uniform(rng, spec.liver_scale) * rng.uniform(0.96, 1.04, size=3)
-    rx1 = 80.0 * sc[0]
-    lobes = [
-        Ellipsoid(np.array([x_c - dome + rx1, ivc_y - 40.0, ivc_z + 22.0]), np.array([rx1, 68.0, 58.0]) * [1, sc[1], sc[2]]),
-        Ellipsoid(np.array([x_c + 30.0, ivc_y + 45.0, ivc_z + 50.0]), np.array([55.0, 62.0, 30.0]) * sc),
-        Ellipsoid(np.array([x_c + 25.0, ivc_y + 5.0, ivc_z + 15.0]), np.array([45.0, 35.0, 35.0]) * sc),
-    ]
-    wobble = [
-        (rng.uniform(2.0, 4.0), rng.uniform(0.02, 0.06, size=3), rng.uniform(0, 2 * np.pi, size=3)) for _ in range(3)
-    ]
-    liver = LiverShape(lobes=lobes, wobble=wobble)
-
-    # liver inside its bounding box, behind the abdominal wall
-    bb_lo = np.min([e.centre - e.radii for e in lobes], axis=0) - 6
-    bb_hi = np.max([e.centre + e.radii for e in lobes], axis=0) + 6
-    i0 = np.clip(np.floor((bb_lo - lo) / s).astype(int), 0, shape)
-    i1 = np.clip(np.ceil((bb_hi - lo) / s).astype(int) + 1, 0, shape)
-    sl = tuple(slice(i0[k], i1[k]) for k in range(3))
-    fx = xs[sl[0]].astype(np.float32)[:, None, None]
-    fy = ys[sl[1]].astype(np.float32)[None, :, None]
-    fz = zs[sl[2]].astype(np.float32)[None, None, :]
-    wall = max(spec.liver_depth_min_mm, fat_mm + 5.0)
-    liver_mask = (liver.field(fx, fy, fz) < 0) & (fz < top[sl[0], sl[1]][:, :, None] - wall) & (fz > 2.0)
-    sub = vol[sl]
-    sub[liver_mask] = Tissue.LIVER
-
-    def top_at(p: np.ndarray) -> float:
-        return float(np.nan_to_num(body_surface_z(spec, p[0], p[1]), nan=-1.0))
-
-    def inside_liver(p: np.ndarray, margin: float = 3.0) -> bool:
-        return bool(liver.field(p[0], p[1], p[2]) < -margin) and p[2] < top_at(p) - wall - margin
-
-    # IVC: along x, rising a little toward the heart superior of the dome
-    ivc_x = np.linspace(-spec.length_mm / 2 - m, spec.length_mm / 2 + m, 40)
-    ivc_pts = np.stack(
-        [
-            ivc_x,
-            ivc_y + 2.0 * np.sin(ivc_x / 60.0 + rng.uniform(0, 6.28)),
-            ivc_z + 0.18 * np.clip(x_c - 10.0 - ivc_x, 0.0, None),
-        ],
-        axis=1,
-    )
-    ivc = [Tube(points=ivc_pts, radii=np.full(len(ivc_pts), ivc_r))]
-
-    # hepatic veins: roots on the IVC's anterior wall at x_c, fanning anteriorly
-    hv: dict[HVLabel, list[Tube]] = {}
-    roots = []
-    dirs = {
-        HVLabel.RHV: ([0.28, -0.80, 0.52], [0.0, -0.75, 0.66]),
-        HVLabel.MHV: ([0.32, -0.08, 0.94], [0.0, 0.05, 1.0]),
-        HVLabel.LHV: ([0.28, 0.78, 0.56], [0.0, 0.6, 0.8]),
-    }
-    c_ivc = np.array([x_c, ivc_y, ivc_z])
-    for label, (d, root_dir) in dirs.items():
-        d = _unit(np.asarray(d) + rng.normal(0, 0.08, size=3))
-        root = c_ivc + (ivc_r - 1.0) * _unit(root_dir) + np.array([rng.normal(0, 2.0), 0, 0])
-        roots.append(root)
-        gens = int(rng.integers(spec.hv_generations[0], spec.hv_generations[1] + 1))
-        params = TreeParams(generations=gens, taper=0.8, angle_deg=(20.0, 38.0))
-        r0 = _uniform(rng, spec.hv_trunk_radius_mm)
-        length = _uniform(rng, spec.hv_trunk_length_mm)
-        # the first few mm lie inside the IVC wall: grow without the liver check there
-        stub = grow_branch(rng, root, d, 6.0, r0, TreeParams(wiggle_deg=0.0, step_mm=2.0), lambda p: True, 0)
-        assert stub is not None
-        tree = grow_tree(rng, stub.points[-1], d, length, r0, params, inside_liver)
-        hv[label] = [stub, *tree] if tree else [stub]
-    confluence = np.mean(roots, axis=0)
-
-    # portal vein: main trunk from inferior-left to the hilum, then right and left trees
-    hilum = np.array([x_c + rng.uniform(42.0, 58.0), ivc_y + rng.uniform(5.0, 15.0), ivc_z + rng.uniform(24.0, 32.0)])
-    pr = _uniform(rng, spec.portal_trunk_radius_mm)
-    main_start = hilum + np.array([45.0, 38.0, -12.0])
-    main = Tube(points=np.linspace(main_start, hilum, 12), radii=np.linspace(pr, pr * 0.95, 12))
-    portal = [main]
-    pparams = TreeParams(generations=2, taper=0.85, angle_deg=(25.0, 45.0), length_ratio=(0.6, 0.85))
-    for d, r_frac, length in (([-0.25, -1.0, 0.25], 0.82, 34.0), ([-0.15, 1.0, 0.55], 0.72, 38.0)):
-        portal += grow_tree(rng, hilum, _unit(d), length, pr * r_frac, pparams, lambda p: inside_liver(p, 1.0))
-
-    spine_z = _uniform(rng, spec.spine_z_mm)
-    aorta_pts = np.stack([ivc_x, np.full_like(ivc_x, 22.0), np.full_like(ivc_x, spine_z + 27.0)], axis=1)
-    aorta = [Tube(points=aorta_pts, radii=np.full(len(aorta_pts), 10.0))]
-
-    # walls first, then lumens (the IVC last, so HV roots open into it), then bone
-    paint_tubes(vol, lo, s, portal, Tissue.PORTAL_WALL, spec.portal_wall_mm, mode="wall")
-    hv_tubes = [t for tubes in hv.values() for t in tubes]
-    paint_tubes(vol, lo, s, hv_tubes + ivc + aorta, Tissue.VESSEL_WALL, spec.vessel_wall_mm, mode="wall")
-    paint_tubes(vol, lo, s, portal, Tissue.PORTAL, mode="lumen")
-    paint_tubes(vol, lo, s, aorta, Tissue.AORTA, mode="lumen")
-    for label, tubes in hv.items():
-        paint_tubes(vol, lo, s, tubes, Tissue(int(label)), mode="lumen")
-    paint_tubes(vol, lo, s, ivc, Tissue.IVC, mode="lumen")
-
-    # spine: vertebral bodies with discs, and the posterior arch
-    yi = np.flatnonzero(np.abs(ys) < 18.0)
-    zi = np.flatnonzero(np.abs(zs - spine_z) < 18.0)
-    ysl, zsl = slice(yi[0], yi[-1] + 1), slice(zi[0], zi[-1] + 1)
-    Y = ys[ysl][None, :, None]
-    Z = zs[zsl][None, None, :]
-    X = xs[:, None, None]
-    vert = ((Y / 16.0) ** 2 + ((Z - spine_z) / 14.0) ** 2 < 1.0) & (np.mod(X + rng.uniform(0, 34), 34.0) > 6.0)
-    sub = vol[:, ysl, zsl]
-    sub[vert & body[:, ysl, zsl]] = Tissue.BONE
-    arch = [Tube(points=np.array([[-spec.length_mm / 2, 0, spine_z - 20.0], [spec.length_mm / 2, 0, spine_z - 20.0]]), radii=np.array([6.0, 6.0]))]
-    paint_tubes(vol, lo, s, arch, Tissue.BONE)
-    paint_tubes(vol, lo, s, _ribs(spec, rng, x_limit=x_c + 60.0), Tissue.BONE)
-    vol[~body] = Tissue.AIR
-
+    a = build_anatomy(seed, spec)
     T_phantom_from_ct = make_T(
         np.array([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), np.array([0.0, 0.0, 100.0])
     )
-    vessels: dict[HVLabel, list[Tube]] = {HVLabel.IVC: ivc, **hv, HVLabel.PORTAL: portal}
     return Phantom(
         seed=int(seed),
         spec=spec,
-        tissue=TissueVolume(labels=vol, origin_mm=lo, spacing_mm=s),
-        liver=liver,
-        vessels=vessels,
-        confluence_mm=confluence,
+        tissue=TissueVolume(labels=a.labels, origin_mm=a.origin_mm, spacing_mm=a.spacing_mm),
+        liver=a.liver,
+        vessels=a.vessels,
+        confluence_mm=a.confluence_mm,
         T_phantom_from_ct=T_phantom_from_ct,
-        fat_mm=fat_mm,
+        fat_mm=a.fat_mm,
     )
 
 
