@@ -136,47 +136,7 @@ class CameraRenderer:
         t_hit = t_table.copy()
         body_hit = np.zeros(n_pix, bool)
         if show_body:
-            # march from the top of the body's slab to the table; refine the first crossing
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t_top = np.where(dz < -1e-9, (self._hmax + 1.0 - o[2]) / dz, 0.0)
-            t0 = np.maximum(t_top, 1e-3)
-            t1 = np.where(np.isfinite(t_table), t_table, t0 + 2000.0)
-            cand = np.flatnonzero(t1 > t0)
-            # rays whose slab segment stays off the footprint cannot hit the body
-            a_pts = o + t0[cand, None] * d[cand]
-            b_pts = o + t1[cand, None] * d[cand]
-            lo = np.minimum(a_pts, b_pts)
-            hi = np.maximum(a_pts, b_pts)
-            half_l, half_w = self.phantom.spec.length_mm / 2, self.phantom.spec.width_mm / 2
-            keep = (hi[:, 0] > -half_l) & (lo[:, 0] < half_l) & (hi[:, 1] > -half_w) & (lo[:, 1] < half_w)
-            cand = cand[keep]
-            ta, tb = t0[cand].astype(np.float32), t1[cand].astype(np.float32)
-            ox, oy, oz = (np.float32(v) for v in o)
-            dx, dy, dzc = (d[cand, k].astype(np.float32) for k in range(3))
-            steps = 10
-            span = (tb - ta) / np.float32(steps)
-            found = np.zeros(len(cand), bool)
-            k_hit = np.full(len(cand), steps, np.int32)
-            for k in range(1, steps + 1):
-                t = ta + span * np.float32(k)
-                below = (oz + t * dzc) <= self._height(ox + t * dx, oy + t * dy)
-                new_hit = below & ~found
-                k_hit[new_hit] = k
-                found |= below
-            idx = np.flatnonzero(found)
-            hi_t = ta[idx] + span[idx] * k_hit[idx]
-            lo_t = hi_t - span[idx]
-            dx, dy, dzc = dx[idx], dy[idx], dzc[idx]
-            for _ in range(7):
-                mid = np.float32(0.5) * (lo_t + hi_t)
-                below = (oz + mid * dzc) <= self._height(ox + mid * dx, oy + mid * dy)
-                hi_t = np.where(below, mid, hi_t)
-                lo_t = np.where(below, lo_t, mid)
-            sel = cand[idx]
-            t_body = hi_t
-            closer = t_body < t_hit[sel]
-            t_hit[sel[closer]] = t_body[closer]
-            body_hit[sel[closer]] = True
+            self._hit_body(o, d, t_table, t_hit, body_hit)
         valid = np.isfinite(t_hit)
         pts = o + np.where(valid, t_hit, 0.0)[:, None] * d
         rgb = self._shade(pts, d, body_hit, valid, t_s)
@@ -189,6 +149,53 @@ class CameraRenderer:
             t_s=float(t_s),
             T_base_from_camera=np.asarray(T_base_from_camera, float).copy(),
         )
+
+    def _hit_body(self, o: np.ndarray, d: np.ndarray, t_table: np.ndarray, t_hit: np.ndarray, body_hit: np.ndarray) -> None:
+        """Rays that hit the body before the table: their distances into ``t_hit``, ``body_hit`` set.
+
+        March from the top of the body's slab to the table; refine the first crossing by bisection.
+        """
+        dz = d[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_top = np.where(dz < -1e-9, (self._hmax + 1.0 - o[2]) / dz, 0.0)
+        t0 = np.maximum(t_top, 1e-3)
+        t1 = np.where(np.isfinite(t_table), t_table, t0 + 2000.0)
+        cand = np.flatnonzero(t1 > t0)
+        # rays whose slab segment stays off the footprint cannot hit the body
+        a_pts = o + t0[cand, None] * d[cand]
+        b_pts = o + t1[cand, None] * d[cand]
+        lo = np.minimum(a_pts, b_pts)
+        hi = np.maximum(a_pts, b_pts)
+        half_l, half_w = self.phantom.spec.length_mm / 2, self.phantom.spec.width_mm / 2
+        keep = (hi[:, 0] > -half_l) & (lo[:, 0] < half_l) & (hi[:, 1] > -half_w) & (lo[:, 1] < half_w)
+        cand = cand[keep]
+        ta, tb = t0[cand].astype(np.float32), t1[cand].astype(np.float32)
+        ox, oy, oz = (np.float32(v) for v in o)
+        dx, dy, dzc = (d[cand, k].astype(np.float32) for k in range(3))
+        steps = 10
+        span = (tb - ta) / np.float32(steps)
+        found = np.zeros(len(cand), bool)
+        k_hit = np.full(len(cand), steps, np.int32)
+        for k in range(1, steps + 1):
+            t = ta + span * np.float32(k)
+            below = (oz + t * dzc) <= self._height(ox + t * dx, oy + t * dy)
+            new_hit = below & ~found
+            k_hit[new_hit] = k
+            found |= below
+        idx = np.flatnonzero(found)
+        hi_t = ta[idx] + span[idx] * k_hit[idx]
+        lo_t = hi_t - span[idx]
+        dx, dy, dzc = dx[idx], dy[idx], dzc[idx]
+        for _ in range(7):
+            mid = np.float32(0.5) * (lo_t + hi_t)
+            below = (oz + mid * dzc) <= self._height(ox + mid * dx, oy + mid * dy)
+            hi_t = np.where(below, mid, hi_t)
+            lo_t = np.where(below, lo_t, mid)
+        sel = cand[idx]
+        t_body = hi_t
+        closer = t_body < t_hit[sel]
+        t_hit[sel[closer]] = t_body[closer]
+        body_hit[sel[closer]] = True
 
     def _shade(self, pts: np.ndarray, d: np.ndarray, body: np.ndarray, valid: np.ndarray, t_s: float) -> np.ndarray:
         """Lambert-shaded colour from precomputed per-session maps; cheap per frame."""

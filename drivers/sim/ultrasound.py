@@ -26,141 +26,18 @@ from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
-from typing import Literal
 
 import cv2
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
 from scipy.ndimage import gaussian_filter, gaussian_filter1d
 
-from liverfsm.drivers.sim.deformation import DeformationParams, drag_plane_offsets, undeformed_plane_yz
+from liverfsm.drivers.sim.deformation import drag_plane_offsets, undeformed_plane_yz
 from liverfsm.drivers.sim.phantom import Phantom, Tissue
-from liverfsm.fan import FanGeometry
+from liverfsm.drivers.sim.ultrasound_labels import visible_labels
+from liverfsm.drivers.sim.ultrasound_params import TissueAcoustics, UltrasoundParams, default_acoustics
 from liverfsm.geometry import T_probe_from_image
 
-
-class TissueAcoustics(BaseModel):
-    """Impedance (MRayl), attenuation (dB/cm/MHz) and scattering amplitude (liver = 1)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    impedance: float = Field(gt=0)
-    attenuation: float = Field(ge=0)
-    scatter: float = Field(ge=0)
-
-
-def default_acoustics() -> dict[str, TissueAcoustics]:
-    """Per-tissue values keyed by :class:`Tissue` name."""
-    A = TissueAcoustics
-    blood = A(impedance=1.61, attenuation=0.18, scatter=0.015)
-    return {
-        "AIR": A(impedance=0.0004, attenuation=1.64, scatter=0.0),
-        "IVC": blood,
-        "RHV": blood,
-        "MHV": blood,
-        "LHV": blood,
-        "PORTAL": blood,
-        "AORTA": blood,
-        "LIVER": A(impedance=1.65, attenuation=0.7, scatter=1.0),
-        "BODY": A(impedance=1.62, attenuation=0.6, scatter=0.55),
-        "FAT": A(impedance=1.38, attenuation=0.63, scatter=0.35),
-        "VESSEL_WALL": A(impedance=1.75, attenuation=1.09, scatter=1.1),
-        "PORTAL_WALL": A(impedance=1.99, attenuation=1.09, scatter=3.2),
-        "BONE": A(impedance=7.8, attenuation=5.0, scatter=1.5),
-        "GEL": A(impedance=1.50, attenuation=0.05, scatter=0.0),
-    }
-
-
-class UltrasoundParams(BaseModel):
-    """Every knob of the B-mode simulator; the profile table (drivers/sim/profiles.py) sets them per profile."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    spacing_mm: tuple[float, float] = Field((0.5, 0.5), description="pixel spacing (row, col)")
-    fov_width_mm: float = Field(80.0, gt=0)
-    fov_depth_mm: float = Field(150.0, gt=0)
-    frequency_mhz: float = Field(3.5, gt=0)
-    gain_db: float = Field(0.0, description="overall gain")
-    dynamic_range_db: float = Field(55.0, gt=10, description="log compression window")
-    liver_grey: float = Field(0.48, gt=0, lt=1, description="where liver at unit gain sits in the window")
-    tgc_db_per_cm_mhz: float = Field(0.65, ge=0, description="time-gain compensation rate (two-way applied)")
-    reflection_gain: float = Field(10.0, ge=0, description="specular echo per unit amplitude reflection")
-    psf_axial_mm: float = Field(0.4, gt=0, description="axial PSF sigma")
-    psf_lateral_mm: float = Field(0.9, gt=0, description="lateral PSF sigma at the focus")
-    psf_lateral_far_mm: float = Field(1.8, gt=0, description="lateral PSF sigma far from the focus")
-    focus_depth_mm: float = Field(60.0, gt=0)
-    speckle_lattice_mm: float = Field(0.5, gt=0, description="scatterer field lattice (speckle grain)")
-    display_smoothing_px: float = Field(0.7, ge=0, description="the scanner's post-log smoothing (sigma, pixels)")
-    noise_db: float = Field(-40.0, description="electronic noise relative to liver echo")
-    clutter: float = Field(0.0, ge=0, description="near-field reverberation haze (relative to liver)")
-    clutter_depth_mm: float = Field(8.0, gt=0)
-    texture: float = Field(0.0, ge=0, description="low-frequency echogenicity variation of tissue")
-    banding_db: float = Field(0.0, ge=0, description="lateral gain non-uniformity (std, dB)")
-    contact_force_n: float = Field(1.0, ge=0, description="below this force: no contact, blank frame")
-    full_coupling_force_n: float = Field(6.0, gt=0, description="force at which coupling is complete")
-    weak_coupling_db: float = Field(25.0, ge=0, description="signal loss at first contact")
-    gel_mm: float = Field(4.0, ge=0, description="largest skin gap under the face still coupled by gel")
-    gain_jitter_db: float = Field(0.0, ge=0, description="per-session gain variation (std)")
-    echo_jitter: float = Field(0.0, ge=0, description="per-session relative echogenicity variation (std)")
-    psf_jitter: float = Field(0.0, ge=0, description="per-session relative speckle size variation (std)")
-    # the probe's geometry (GE Vscan Air CL: convex array, 2-5 MHz; radius and angle not published)
-    probe: Literal["linear", "curvilinear"] = Field("linear", description="linear: rectangular frame; curvilinear: a fan")
-    fan_radius_mm: float = Field(50.0, gt=0, description="curvilinear: radius of curvature of the array")
-    fan_angle_deg: float = Field(60.0, gt=0, lt=150, description="curvilinear: opening angle of the fan")
-    fan_lines: int = Field(160, ge=16, le=1024, description="curvilinear: scan lines over the fan")
-    # elevational beam (slice thickness; Skolnick 1991: 3-8 mm for abdominal probes)
-    elevation_fwhm_mm: float = Field(0.0, ge=0, description="slab FWHM at the elevation focus (0: a thin plane)")
-    elevation_focus_mm: float = Field(65.0, gt=0, description="depth of the fixed elevation (lens) focus")
-    elevation_spread: float = Field(0.1, ge=0, description="FWHM growth per mm away from the elevation focus")
-    speckle_elevation_mm: float = Field(0.0, ge=0, description="scatterer lattice along the slab's normal (0: speckle_lattice_mm)")
-    # image artefacts
-    sidelobe_db: float = Field(-120.0, le=0, description="integrated side-lobe level of the lateral PSF (lumen clutter)")
-    sidelobe_width_mm: float = Field(3.0, gt=0, description="lateral reach (sigma) of the side-lobe pedestal")
-    reverberation: float = Field(0.0, ge=0, lt=1, description="echo of a near-field interface per extra round trip to the face")
-    reverberation_depth_mm: float = Field(25.0, gt=0, description="interfaces shallower than this reverberate (skin, fat)")
-    edge_shadow_db_per_mm: float = Field(0.0, ge=0, description="loss per mm a beam runs along a vessel's lateral wall")
-    edge_shadow_max_db: float = Field(12.0, ge=0, description="cap of the edge shadow")
-    gap_coupling_db: float = Field(0.0, ge=0, description="loss of a scan line whose face is gel_mm off the skin")
-    deformation: DeformationParams = Field(default_factory=DeformationParams)
-    acoustics: dict[str, TissueAcoustics] = Field(default_factory=default_acoustics)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return (int(round(self.fov_depth_mm / self.spacing_mm[0])), int(round(self.fov_width_mm / self.spacing_mm[1])))
-
-    @property
-    def fan(self) -> FanGeometry | None:
-        """The curvilinear probe's field of view (None for a linear probe)."""
-        if self.probe != "curvilinear":
-            return None
-        return FanGeometry(radius_mm=self.fan_radius_mm, angle_deg=self.fan_angle_deg, depth_mm=self.fov_depth_mm)
-
-
-def visible_labels(labels: np.ndarray, fan: FanGeometry | None = None, spacing_mm: tuple[float, float] = (0.5, 0.5)) -> np.ndarray:
-    """A label frame as an annotator would draw it on the B-mode image.
-
-    Beyond bone or air along a beam line (a rib's shadow, gas, a column off the body) no
-    echo returns, so nobody could mark a vessel there: such pixels are relabelled as plain
-    body tissue. Segmentation datasets and evaluations use these labels; the simulator's
-    own label frames keep the anatomy. A linear probe's beam lines are the columns; a convex
-    probe's (``fan``, frames of ``spacing_mm``) run radially, so its shadows fan out.
-    """
-    blocked = (labels == Tissue.BONE) | (labels == Tissue.AIR)
-    if fan is None:
-        shadow = np.cumsum(blocked, axis=0) > 0
-    else:
-        rows, cols = labels.shape
-        s_row, s_col = spacing_mm
-        y, z = fan.beam_yz(rows, cols, s_row)
-        col = ((cols / 2.0 - 0.5) - y / s_col).astype(np.float32)
-        row = (z / s_row - 0.5).astype(np.float32)
-        beam = cv2.remap(blocked.astype(np.uint8), col, row, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-        beam_shadow = (np.cumsum(beam, axis=0) > 0).astype(np.uint8)
-        map_line, map_sample = fan.scan_conversion_maps((rows, cols), spacing_mm, cols, s_row)
-        shadow = cv2.remap(beam_shadow, map_line, map_sample, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
-    out = labels.copy()
-    out[shadow & (labels >= Tissue.IVC) & (labels <= Tissue.PORTAL)] = Tissue.BODY
-    return out
+__all__ = ["TissueAcoustics", "UltrasoundParams", "UltrasoundSim", "UsStages", "default_acoustics", "visible_labels"]
 
 
 @dataclass(slots=True)
@@ -202,7 +79,16 @@ class UltrasoundSim:
         self.params = params
         self.seed = int(seed)
         self.fan = params.fan
-        rng = np.random.default_rng([self.seed, 5150])
+        rng = np.random.default_rng([self.seed, 5150])  # one stream, drawn in this order
+        self._init_scatterers(rng)
+        line_step_mm = self._init_beam_grid()
+        self._init_acoustics()
+        self._init_psf(line_step_mm)
+        self._init_artefacts(rng)
+
+    def _init_scatterers(self, rng: np.random.Generator) -> None:
+        """The tissue's scatterer and texture fields, and the session's appearance (the stream's first draws)."""
+        params = self.params
         # complex Gaussian scatterers on a periodic lattice (a field fixed to the tissue)
         re = rng.standard_normal(_TILE, dtype=np.float32)
         im = rng.standard_normal(_TILE, dtype=np.float32)
@@ -213,6 +99,11 @@ class UltrasoundSim:
         self._gain_db = params.gain_db + rng.normal(0, params.gain_jitter_db) if params.gain_jitter_db else params.gain_db
         self._echo = max(0.3, 1.0 + rng.normal(0, params.echo_jitter)) if params.echo_jitter else 1.0
         self._psf = max(0.5, 1.0 + rng.normal(0, params.psf_jitter)) if params.psf_jitter else 1.0
+
+    def _init_beam_grid(self) -> np.ndarray:
+        """The image grid, the beam grid (a fan's lines and scan conversion) and the elevational
+        slab; returns the lateral step between scan lines per row (mm)."""
+        params = self.params
         rows, cols = params.shape
         self._rows, self._cols = rows, cols
         T = T_probe_from_image((rows, cols), params.spacing_mm)
@@ -240,7 +131,6 @@ class UltrasoundSim:
             beyond = np.hypot(y, z + fan.radius_mm) > fan.radius_mm + fan.depth_mm
             # outside the fan: nothing below the beam's end, "no tissue in the way" above it
             self._outside_label = np.where(beyond, np.uint8(Tissue.AIR), np.uint8(Tissue.GEL))
-        n_lines = self._n_lines
         # elevational slab: sub-plane offsets (rows, 1) per node, thinnest at the elevation focus
         if params.elevation_fwhm_mm > 0:
             fwhm = np.sqrt(params.elevation_fwhm_mm**2 + (params.elevation_spread * (self._depth - params.elevation_focus_mm)) ** 2)
@@ -248,7 +138,11 @@ class UltrasoundSim:
             self._slab = [(np.float32(w), (c * sigma).astype(np.float32)[:, None] if c else None) for c, w in zip(_SLAB_NODES, _SLAB_WEIGHTS)]
         else:
             self._slab = [(np.float32(1.0), None)]
-        # acoustic look-up tables by tissue code
+        return line_step_mm
+
+    def _init_acoustics(self) -> None:
+        """Acoustic look-up tables by tissue code."""
+        params = self.params
         n = 256
         self._Z = np.ones(n, np.float32) * 1.6
         self._alpha = np.zeros(n, np.float32)
@@ -258,6 +152,11 @@ class UltrasoundSim:
             self._Z[code], self._alpha[code], self._mu[code] = a.impedance, a.attenuation, a.scatter
         self._lumen = np.zeros(n, bool)
         self._lumen[list(_LUMEN_CODES)] = True
+
+    def _init_psf(self, line_step_mm: np.ndarray) -> None:
+        """The point spread in beam-grid samples and the speckle's normalisation."""
+        params = self.params
+        s_row, s_col = params.spacing_mm
         # point spread in beam-grid samples: axial, and lateral widening away from the focus
         self._sig_ax = params.psf_axial_mm * self._psf / s_row
         w = np.clip(np.abs(self._depth - params.focus_depth_mm) / params.focus_depth_mm, 0.0, 1.0)
@@ -284,6 +183,12 @@ class UltrasoundSim:
         self._side_scale = np.float32(0.0)
         if self.fan is not None or params.sidelobe_db > -100 or self._elevation_lattice():
             self._calibrate_speckle()
+
+    def _init_artefacts(self, rng: np.random.Generator) -> None:
+        """Time-gain compensation and the probe's fixed artefacts (the stream's last draws)."""
+        params = self.params
+        rows, n_lines = self._rows, self._n_lines
+        s_row = params.spacing_mm[0]
         # time-gain compensation (two-way), per row
         f = params.frequency_mhz
         self._tgc_db = (2.0 * params.tgc_db_per_cm_mhz * f * self._depth / 10.0).astype(np.float32)[:, None]
@@ -416,40 +321,12 @@ class UltrasoundSim:
         p = self.params
         rows, n_lines = self._rows, self._n_lines
         T = np.asarray(T_phantom_from_probe, dtype=float)
-        py, pz = undeformed_plane_yz(self._beam_y, self._beam_z, force_n, p.deformation)
-        pts = _plane_points(T, py, pz, drag_plane_offsets(self._beam_y, self._beam_z, drag_probe_mm, p.deformation))
-        labels = self.phantom.tissue.lookup(pts)
-        # leading air under the face: gel if the gap is small, else the line is uncoupled; the
-        # skin wraps a convex face as the force rises, so its edges (sag_mm up) couple last
-        solid = labels != Tissue.AIR
-        first = np.where(solid.any(axis=0), solid.argmax(axis=0), rows)
-        gap_mm = first * np.float32(p.spacing_mm[0])
-        frac = float(np.clip((force_n - p.contact_force_n) / max(p.full_coupling_force_n - p.contact_force_n, 1e-6), 0, 1))
-        coupled = gap_mm <= p.gel_mm + self._sag_mm * np.float32(frac)
-        lead = np.arange(rows)[:, None] < first[None, :]
-        gel = lead & coupled[None, :]
-        labels = np.where(gel, np.uint8(Tissue.GEL), labels)
+        pts, labels, gel, gap_mm, frac, coupled = self._coupling(T, force_n, drag_probe_mm)
         contact = bool(force_n >= p.contact_force_n and coupled.any())
         if not contact:
             z = np.zeros((rows, self._cols), np.float32)
             return UsStages(np.zeros((rows, self._cols), np.uint8), z, np.zeros((rows, self._cols), np.uint8), z, coupled, False)
-
-        # the elevational slab: acoustic properties averaged over its sub-planes
-        mu = np.zeros(labels.shape, np.float32)
-        refl = np.zeros(labels.shape, np.float32)
-        refl2 = np.zeros(labels.shape, np.float32)
-        alpha = np.zeros(labels.shape, np.float32)
-        x_axis = T[:3, 0].astype(np.float32)
-        for weight, offset in self._slab:
-            lab = labels if offset is None else np.where(gel, np.uint8(Tissue.GEL), self.phantom.tissue.lookup(pts + offset[..., None] * x_axis))
-            Z = self._Z[lab]
-            r = np.zeros(lab.shape, np.float32)
-            r[1:] = np.abs(Z[1:] - Z[:-1]) / (Z[1:] + Z[:-1])
-            mu += weight * self._mu[lab]
-            refl += weight * r
-            refl2 += weight * (r * r)
-            alpha += weight * self._alpha[lab]
-        mu *= np.float32(self._echo)
+        mu, refl, refl2, alpha = self._slab_acoustics(T, pts, labels, gel)
         # two-way transmission through the interfaces above (an echo at row i is seen through them)
         trans = np.cumprod(1.0 - refl2, axis=0, dtype=np.float32)
         trans[1:] = trans[:-1].copy()
@@ -484,7 +361,57 @@ class UltrasoundSim:
             trans = self._to_frame(trans, cv2.INTER_LINEAR, 0.0)
             labels = np.where(self._fan_mask, self._to_frame(labels, cv2.INTER_NEAREST, 0), self._outside_label)
         env = np.abs(sig).astype(np.float32)
-        # log compression into the display window
+        return UsStages(self._display(env), env, labels, trans, coupled, True)
+
+    def _coupling(
+        self, T: np.ndarray, force_n: float, drag_probe_mm: tuple[float, float]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float, np.ndarray]:
+        """The beam grid's tissue at this pose and force, and which scan lines couple.
+
+        Leading air under the face is gel if the gap is small, else the line is uncoupled; the
+        skin wraps a convex face as the force rises, so its edges (sag_mm up) couple last.
+        Returns (points, labels, gel mask, gap per line (mm), coupling fraction, coupled lines).
+        """
+        p = self.params
+        rows = self._rows
+        py, pz = undeformed_plane_yz(self._beam_y, self._beam_z, force_n, p.deformation)
+        pts = _plane_points(T, py, pz, drag_plane_offsets(self._beam_y, self._beam_z, drag_probe_mm, p.deformation))
+        labels = self.phantom.tissue.lookup(pts)
+        solid = labels != Tissue.AIR
+        first = np.where(solid.any(axis=0), solid.argmax(axis=0), rows)
+        gap_mm = first * np.float32(p.spacing_mm[0])
+        frac = float(np.clip((force_n - p.contact_force_n) / max(p.full_coupling_force_n - p.contact_force_n, 1e-6), 0, 1))
+        coupled = gap_mm <= p.gel_mm + self._sag_mm * np.float32(frac)
+        lead = np.arange(rows)[:, None] < first[None, :]
+        gel = lead & coupled[None, :]
+        labels = np.where(gel, np.uint8(Tissue.GEL), labels)
+        return pts, labels, gel, gap_mm, frac, coupled
+
+    def _slab_acoustics(
+        self, T: np.ndarray, pts: np.ndarray, labels: np.ndarray, gel: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The elevational slab: acoustic properties averaged over its sub-planes
+        (scatter, reflection, squared reflection, attenuation)."""
+        mu = np.zeros(labels.shape, np.float32)
+        refl = np.zeros(labels.shape, np.float32)
+        refl2 = np.zeros(labels.shape, np.float32)
+        alpha = np.zeros(labels.shape, np.float32)
+        x_axis = T[:3, 0].astype(np.float32)
+        for weight, offset in self._slab:
+            lab = labels if offset is None else np.where(gel, np.uint8(Tissue.GEL), self.phantom.tissue.lookup(pts + offset[..., None] * x_axis))
+            Z = self._Z[lab]
+            r = np.zeros(lab.shape, np.float32)
+            r[1:] = np.abs(Z[1:] - Z[:-1]) / (Z[1:] + Z[:-1])
+            mu += weight * self._mu[lab]
+            refl += weight * r
+            refl2 += weight * (r * r)
+            alpha += weight * self._alpha[lab]
+        mu *= np.float32(self._echo)
+        return mu, refl, refl2, alpha
+
+    def _display(self, env: np.ndarray) -> np.ndarray:
+        """Log compression of the envelope into the display window (uint8)."""
+        p = self.params
         dr = p.dynamic_range_db
         level = 20.0 * np.log10(env + np.float32(1e-6)) + np.float32(self._gain_db)
         if p.display_smoothing_px > 0:
@@ -493,7 +420,7 @@ class UltrasoundSim:
         image = np.clip(img, 0, 255).astype(np.uint8)
         if self.fan is not None:
             image[~self._fan_mask] = 0
-        return UsStages(image, env, labels, trans, coupled, True)
+        return image
 
     def _to_frame(self, beam: np.ndarray, interpolation: int, outside: float) -> np.ndarray:
         """Scan-convert beam-grid data (samples, lines) into the Cartesian frame (rows, cols)."""
