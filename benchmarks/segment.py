@@ -41,10 +41,10 @@ def quality(data_root: Path, out_json: Path | None) -> None:
     from liverfsm.vision.dataset import (
         MANIFEST_NAME,
         acquisition_heldout_params,
-        collect,
         default_heldout_params,
         read_manifest,
     )
+    from liverfsm.drivers.sim.collect import collect
     from liverfsm.vision.train import EvalReport, evaluate
 
     torch.set_num_threads(2)

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from liverfsm.vision.dataset import MANIFEST_NAME, collect, default_training_params
+from liverfsm.vision.dataset import MANIFEST_NAME, default_training_params
 
 if TYPE_CHECKING:
     from liverfsm.vision.train import TrainParams
@@ -25,6 +25,8 @@ DEFAULT_OUT = Path("logs/weights")
 def ensure_dataset(data: Path, progress: bool = True) -> None:
     if (data / MANIFEST_NAME).is_file():
         return
+    from liverfsm.drivers.sim.collect import collect  # the twin's sweep, only when there is no dataset
+
     sys.stderr.write(f"no dataset at {data}; collecting the default one\n")
     collect(data, default_training_params(), progress=progress)
 

@@ -140,7 +140,7 @@ def test_collect_mission_validates_on_the_hardware_backend(tmp_path: Path, capsy
 def test_collect_label_train_loop_on_the_sim(tmp_path: Path) -> None:
     from importlib import resources
 
-    from liverfsm.vision.dataset import collect_dataset
+    from liverfsm.drivers.sim.collect import collect_dataset
     from liverfsm.vision.segment import WEIGHTS_PACKAGE, UNetSegmenter
     from liverfsm.vision.train import TrainParams, train
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from liverfsm.vision.dataset import collect_dataset, load_frames, read_manifest
+from liverfsm.drivers.sim.collect import collect_dataset
+from liverfsm.vision.dataset import load_frames, read_manifest
 from liverfsm.vision.segment import SegmenterMeta, UNetSegmenter
 from liverfsm.vision.train import TrainParams, train
 from liverfsm.vision.unet import UNetConfig
