@@ -2,7 +2,8 @@
 # Sets up liverfsm on a fresh machine: the system library pyrealsense2 needs, the viewer's
 # packages for the real-viewer test, a virtual
 # environment in .venv, the CPU build of torch pinned for this machine, and the package
-# (editable) with its test tools and Ray (the `cluster` extra, for `--executor ray`). Idempotent:
+# (editable) with every layer's extra (`all`: vision, sim, hardware, eval), its test tools and
+# Ray (the `cluster` extra, for `--executor ray`). Idempotent:
 # a second run only checks and returns.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -46,8 +47,8 @@ echo "install: installing into $VENV (torch CPU build, then liverfsm)"
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip setuptools 2>&1 | grep -v "^WARNING: Location" || true
 # torch 2.13.0 is the CPU build this machine provides; a looser pin pulls a multi-GB CUDA build.
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check "torch==2.13.0" 2>&1 | grep -v "^WARNING: Location" || true
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".[test,cluster,xsim]" 2>&1 | grep -v "^WARNING: Location" || true
-"$VENV/bin/python" -c "import liverfsm, torch, pyrealsense2, rtde_control, SimpleITK, rerun, cv2, transitions, ray, pymust"
+"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".[all,test,cluster,xsim]" 2>&1 | grep -v "^WARNING: Location" || true
+"$VENV/bin/python" -c "import liverfsm, torch, pyrealsense2, rtde_control, SimpleITK, rerun, cv2, scipy, matplotlib, transitions, ray, pymust"
 "$VENV/bin/rerun" analytics disable >/dev/null 2>&1 || true
 echo "$want" > "$STAMP"
 echo "install: done"
