@@ -12,19 +12,21 @@ import argparse
 import socket
 import time
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, ValidationError
 
 from liverfsm.cancel import CancelScope
 from liverfsm.drivers.calibration import CalibrationError, load_calibration
-from liverfsm.drivers.hardware import HardwareSettings
-from liverfsm.drivers.sim.backend import SimRig, make_sim_rig
-from liverfsm.drivers.twin_sensors import TwinCameraSettings, TwinProbeSettings, TwinSpec, twin_spec_of
 from liverfsm.drivers.realsense import CameraError, RealSenseCamera
 from liverfsm.drivers.ur5e import RobotConnectionError, probe_controller
 from liverfsm.drivers.ur_protocol import DASHBOARD_PORT
 from liverfsm.drivers.video_probe import ProbeError, VideoProbe
+
+if TYPE_CHECKING:  # the bench's settings hold the twin's (hardware in the loop): imported when a check runs
+    from liverfsm.drivers.hardware import HardwareSettings
+    from liverfsm.drivers.sim.backend import SimRig
+    from liverfsm.drivers.twin_sensors import TwinCameraSettings, TwinProbeSettings, TwinSpec
 
 Check = Literal["reachable", "streaming", "calibrated"]
 
@@ -167,6 +169,8 @@ def check_calibration(settings: HardwareSettings) -> list[DoctorLine]:
 
 def check_twin(device: str, settings: TwinCameraSettings | TwinProbeSettings, spec: TwinSpec, twin: SimRig | Exception) -> list[DoctorLine]:
     """A device the twin stands in for: its world builds, and it renders at the twin's start pose."""
+    from liverfsm.drivers.twin_sensors import TwinCameraSettings
+
     name = f"twin (seed {spec.seed}, {spec.profile})"
     if isinstance(twin, Exception):
         return [
@@ -189,6 +193,9 @@ def check_twin(device: str, settings: TwinCameraSettings | TwinProbeSettings, sp
 
 def run_doctor(settings: HardwareSettings) -> list[DoctorLine]:
     """Every check, robot first; each device's failures stay on its own lines."""
+    from liverfsm.drivers.sim.backend import make_sim_rig
+    from liverfsm.drivers.twin_sensors import TwinCameraSettings, TwinProbeSettings, twin_spec_of
+
     calibrated = {line.device: line for line in check_calibration(settings)}
     spec = twin_spec_of(settings.camera, settings.probe)
     twin: SimRig | Exception | None = None
@@ -210,6 +217,7 @@ def run_doctor(settings: HardwareSettings) -> list[DoctorLine]:
 
 def settings_from_mission(path: Path, overrides: list[str]) -> HardwareSettings:
     """The ``drivers:`` section of a mission (with ``--set`` overrides) as hardware settings."""
+    from liverfsm.drivers.hardware import HardwareSettings
     from liverfsm.yamlsource import apply_overrides, load_document
 
     doc = load_document(path)

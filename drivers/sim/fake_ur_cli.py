@@ -14,15 +14,18 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, PlaneSurface
 from liverfsm.drivers.sim.faults import FaultSpec, controller_faults
-from liverfsm.drivers.sim.robot import ArmParams, SimArm
 from liverfsm.geometry import probe_down_pose
 
 from liverfsm.drivers.sim.profile_names import PROFILE_NAMES as PROFILES
+
+if TYPE_CHECKING:  # the twin's arm is imported when the command runs, not when the CLI starts
+    from liverfsm.drivers.sim.robot import ArmParams
 
 
 def arm_params_for(profile: str) -> ArmParams:
@@ -104,6 +107,8 @@ def build_controller(args: argparse.Namespace) -> FakeURController:
         arm = rig.robot.arm  # the same SimArm (surface, tool error, sensor) the sim backend drives
         params = params.model_copy(update={"T_flange_from_probe": rig.calibration.T_flange_from_probe})
         return FakeURController(params, arm)
+    from liverfsm.drivers.sim.robot import SimArm
+
     start = args.start_mm if args.start_mm is not None else (500.0, 0.0, 250.0)
     T0 = probe_down_pose(np.asarray(start, dtype=float))
     arm = SimArm(PlaneSurface(args.surface_z_mm, args.surface_slope, start[0]), arm_params_for(args.profile), args.seed, T0)

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from liverfsm.drivers.sim.phantom import PhantomSpec, make_phantom, write_phantom
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the ``phantom`` subcommand to the ``liverfsm`` command line."""
@@ -18,6 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from liverfsm.drivers.sim.phantom import PhantomSpec, make_phantom, write_phantom  # the twin only when the command runs
+
     try:
         spec = PhantomSpec() if args.spacing is None else PhantomSpec(ct_spacing_mm=args.spacing)
     except ValueError as err:
