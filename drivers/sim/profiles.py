@@ -113,7 +113,7 @@ def _bench(name: ProfileName, probe: dict[str, object]) -> SimProfile:
         arm=ArmParams(),
         calibration=CalibrationError(),
         ultrasound=UltrasoundParams(
-            **probe,  # type: ignore[arg-type]
+            **probe,
             noise_db=-38.0,
             clutter=0.35,
             texture=0.06,
@@ -152,7 +152,7 @@ def _hard() -> SimProfile:
         ),
         calibration=CalibrationError(probe_offset_mm=2.0, probe_tilt_deg=1.0, camera_offset_mm=3.0, camera_rotation_deg=1.0),
         ultrasound=UltrasoundParams(
-            **VSCAN_AIR_CL,  # type: ignore[arg-type]
+            **VSCAN_AIR_CL,
             noise_db=-30.0,
             gain_db=3.0,
             dynamic_range_db=50.0,
