@@ -10,7 +10,7 @@ control tick to the run's :class:`liverfsm.watchdog.Watchdogs`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Callable, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -185,12 +185,76 @@ class Calibration(BaseModel):
         return np.linalg.inv(np.asarray(self.T_flange_from_probe)) @ np.asarray(self.T_flange_from_camera)
 
 
+class Truth(Protocol):
+    """The twin's oracle: what is really where, for observers that score a run (never for states).
+
+    Implemented by the twin (:class:`liverfsm.drivers.sim.truth.TwinTruth`, also on a
+    hardware-in-the-loop run whose body is the twin's); None on real hardware. Every answer is
+    the truth of the moment (the phantom may have slipped), or of mission time ``at_s``.
+    """
+
+    @property
+    def T_base_from_ct(self) -> np.ndarray:
+        """The true rigid CT (LPS mm) -> base mapping now."""
+
+    @property
+    def table_z_mm(self) -> float:
+        """Height of the table top in the base frame."""
+
+    def ct_to_base(self, points_ct: np.ndarray, at_s: float | None = None) -> np.ndarray:
+        """Where the anatomy at CT points lies (base mm), now or at mission time ``at_s``."""
+
+    def seen_by_probe(self, points_base: np.ndarray, at_s: float | None = None) -> np.ndarray:
+        """Where the calibrated probe images base-frame points (the calibration error applied)."""
+
+    def T_seen_from_true(self, at_base: np.ndarray) -> np.ndarray:
+        """Base points to where the calibrated probe, on the skin above ``at_base``, images them."""
+
+    def surface_z_mm(self, x_mm: float, y_mm: float) -> float:
+        """Top of the body in the base frame (NaN off the body)."""
+
+    def true_probe_pose(self) -> np.ndarray:
+        """T_base_from_probe of the real probe tip now."""
+
+    def label_image(self) -> np.ndarray:
+        """HV labels of the plane the probe really images now, as visible (the frame's shape)."""
+
+    def hv_masks(self, branch_radius_mm: float) -> tuple[np.ndarray, np.ndarray]:
+        """Full-vessel and branching-point masks of that plane (the segmenters' two tasks)."""
+
+    @property
+    def label_acquisitions(self) -> bool:
+        """Whether observers keep the masks of every frame an acquisition takes (evaluation only)."""
+
+
+FrameListener = Callable[[UsFrame], None]
+
+
+class FrameTap:
+    """A probe whose every delivered frame is also handed to listeners (the run's observers).
+
+    The listeners only look: the frame the state gets is the probe's own, unchanged.
+    """
+
+    def __init__(self, probe: Probe, listener: FrameListener) -> None:
+        self.inner = probe
+        self._listener = listener
+
+    def frame(self, newer_than_s: float | None = None) -> UsFrame:
+        frame = self.inner.frame(newer_than_s)
+        self._listener(frame)
+        return frame
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+
 @dataclass
 class Rig:
     """Everything a liver state may touch: the drivers, the clock and the calibration.
 
-    ``truth`` is the sim's oracle (None on hardware): only the evaluation and the summary's
-    error fields may read it, never a state's decisions.
+    ``truth`` is the twin's oracle (None on hardware): only observers read it
+    (:mod:`liverfsm.observe`), never a state.
     """
 
     robot: Robot
@@ -198,7 +262,11 @@ class Rig:
     probe: Probe
     clock: Clock
     calibration: Calibration
-    truth: object | None = None
+    truth: Truth | None = None
+
+    def tap_frames(self, listener: FrameListener) -> None:
+        """Hand every frame the probe delivers from now on to ``listener`` too (observers)."""
+        self.probe = FrameTap(self.probe, listener)
 
     def close(self) -> None:
         for part in (self.probe, self.camera, self.robot):

@@ -118,7 +118,7 @@ def make_hardware_rig(settings: HardwareSettings, scope: CancelScope, watchdogs:
         if spec is not None:
             twin = make_twin_sensors(spec, settings.camera, settings.probe, robot, calibration, clock, scope, watchdogs)
             if twin.camera is not None and twin.probe is not None:
-                truth = twin.world  # the whole body is the twin's: its truth is this run's
+                truth = twin.truth()  # the whole body is the twin's: its truth is this run's
         camera: Any
         probe: Any
         if twin is not None and twin.camera is not None:

@@ -25,6 +25,7 @@ from liverfsm.drivers.base import Calibration, Robot
 from liverfsm.drivers.sim.backend import SimCamera, SimProbe, SimSettings, make_sim_rig
 from liverfsm.drivers.sim.faults import FaultSchedule
 from liverfsm.drivers.sim.profiles import ProfileName
+from liverfsm.drivers.sim.truth import TwinTruth
 from liverfsm.drivers.sim.world import SimWorld
 from liverfsm.geometry import invert
 from liverfsm.watchdog import Watchdogs
@@ -91,6 +92,12 @@ class TwinSensors:
     world: SimWorld
     camera: SimCamera | None
     probe: SimProbe | None
+
+    def truth(self) -> TwinTruth:
+        """The twin's truth of this run (its world, and the real arm's pose as the twin sees it)."""
+        if self.probe is None:
+            raise ValueError("the twin's truth needs the twin's probe")
+        return TwinTruth(self.world, self.probe)
 
 
 def twin_spec_of(camera: BaseModel, probe: BaseModel) -> TwinSpec | None:

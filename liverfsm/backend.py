@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, Callable, ClassVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -47,6 +47,9 @@ class Resources:
 
     def restore(self, snapshot: dict[str, Any]) -> None:
         """Restore a snapshot when a run resumes."""
+
+    def tap_frames(self, listener: Callable[[Any], None]) -> None:
+        """Hand every probe frame to ``listener`` too (the run's observers); nothing without a probe."""
 
     def close(self) -> None:
         """Release drivers; called once, also after an abort."""

@@ -22,6 +22,7 @@ from liverfsm.cancel import CancelScope
 from liverfsm.clock import Clock
 
 if TYPE_CHECKING:
+    from liverfsm.observe import Observers, Section
     from liverfsm.record import RunRecorder
 
 _MISSING = object()
@@ -44,11 +45,13 @@ class Context:
         recorder: "RunRecorder | None" = None,
         resources: Any = None,
         values: dict[str, Any] | None = None,
+        observers: "Observers | None" = None,
     ) -> None:
         self.clock = clock
         self.scope = scope
         self.recorder = recorder
         self.resources = resources
+        self.observers = observers
         self._values: dict[str, Any] = dict(values or {})
         # Who runs and what it may write, per thread: the engine binds each state's worker, so
         # an abandoned worker finishing late cannot unbind (or write for) the next state.
@@ -90,6 +93,23 @@ class Context:
     def log(self, message: str, level: str = "INFO") -> None:
         if self.recorder is not None:
             self.recorder.log_text(message, level=level, state=self.state_name)
+
+    def report(self, key: str, section: "Section") -> "Section":
+        """Put a section (a model, or a list of models) into summary.json under ``key``.
+
+        The model is the writing module's own (``RegistrationReport``, ``TargetResult``); the
+        run's observers see it first and may extend it (the sim adds its errors against the
+        truth). Returns what was stored; fields that are None are left out of the file.
+        """
+        if self.observers is not None:
+            section = self.observers.report(self, key, section)
+        if self.recorder is not None:
+            if isinstance(section, BaseModel):
+                doc: Any = section.model_dump(mode="json", exclude_none=True)
+            else:
+                doc = [item.model_dump(mode="json", exclude_none=True) for item in section]
+            self.recorder.set_section(key, doc)
+        return section
 
     @property
     def state_name(self) -> str | None:

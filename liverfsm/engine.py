@@ -17,7 +17,7 @@ import signal
 import threading
 import time
 import traceback
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,7 @@ from liverfsm.files import FileProblem, read_regular_text
 from liverfsm.graph import graph_edges, graph_nodes
 from liverfsm.guard import GuardError
 from liverfsm.mission import GUARD_FAILED, TIMEOUT, LoadedMission
+from liverfsm.observe import Observers, StateVisit
 from liverfsm.operator import AutoApprove, Operator
 from liverfsm.record import RunRecorder, StateRecord, Summary, utc_now
 from liverfsm.watchdog import Trip, Watchdogs
@@ -167,7 +168,9 @@ class Engine:
                 result = self._finish("aborted", None, f"backend: {one_line(exc)}", EXIT_BAD_INPUT, wall0)
                 return result
             self.recorder.set_clock(resources.clock.now)
-            ctx = Context(resources.clock, self.scope, self.recorder, resources)
+            observers = Observers.attach(resources)
+            ctx = Context(resources.clock, self.scope, self.recorder, resources, observers=observers)
+            observers.bind(ctx, resources)
             try:
                 start = self._prepare(ctx, resources)
             except BadInput as exc:
@@ -325,12 +328,17 @@ class Engine:
         self.summary.states.append(record)
         if is_safe:
             self._safe_ran = True
+        visit = StateVisit(current, rs.plugin, started_s=record.started_s)
+        if ctx.observers is not None:
+            ctx.observers.state_entered(ctx, visit)
         trigger, reason = self._run_state(ctx, resources, current, record, is_safe)
         record.ended, record.ended_s = utc_now(), resources.clock.now()
         record.duration_s = record.ended_s - record.started_s
         record.wall_s = time.monotonic() - wall_entered
         record.outcome = trigger if reason is None or trigger != "abort" else f"abort ({reason.kind})"
         record.reason = reason.detail if reason else None
+        if ctx.observers is not None:  # the observers score the visit (liverfsm/observe.py)
+            ctx.observers.state_exited(ctx, replace(visit, outcome=record.outcome, ended_s=record.ended_s))
         self.recorder.event("state_left", state=current, outcome=record.outcome, attempts=record.attempts, duration_s=record.duration_s)
         self.recorder.write_summary()
         if is_safe and trigger == "abort":  # the safe state itself failed: stop here

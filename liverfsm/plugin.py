@@ -4,7 +4,7 @@ A state plugin is a class with a pydantic ``Params`` model, the outcomes it may 
 context keys it reads and writes, and ``run(ctx) -> outcome``. Plugins are found three ways:
 the engine's own built-ins, installed packages through an entry-point group, and
 ``module:Class`` references to a user's own module. The same registry mechanism finds
-watchdog monitors, backends, mission inputs and CLI commands, so the engine imports nothing
+watchdog monitors, backends, mission inputs, run observers and CLI commands, so the engine imports nothing
 from ``states/`` or ``drivers/``.
 """
 
@@ -93,6 +93,7 @@ MONITOR_GROUP = "liverfsm.watchdogs"
 BACKEND_GROUP = "liverfsm.backends"
 INPUT_GROUP = "liverfsm.inputs"
 COMMAND_GROUP = "liverfsm.commands"
+OBSERVER_GROUP = "liverfsm.observers"
 
 
 class RegistryError(LookupError):
@@ -189,6 +190,12 @@ def backend_registry() -> "Registry[Any]":
     from liverfsm.backend import Backend
 
     return Registry(BACKEND_GROUP, Backend, builtins={"none": "liverfsm.backend:NoBackend"})
+
+
+def observer_registry() -> "Registry[Any]":
+    from liverfsm.observe import Observer
+
+    return Registry(OBSERVER_GROUP, Observer)
 
 
 def input_registry() -> Registry[type[Input]]:

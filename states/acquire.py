@@ -10,12 +10,15 @@ if asked, when the HV area collapses. The volume's geometry comes from the sweep
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
 from liverfsm.context import Context
+from liverfsm.drivers.base import UsFrame
+from liverfsm.fan import FanGeometry
 from liverfsm.geometry import probe_down_pose
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.motion import BodyMoves, MotionParams, rig_of, settled_frame
@@ -48,6 +51,7 @@ class Acquisition(BaseModel):
     stopped_early: list[str] = Field(default_factory=list)
     mean_force_n: float
     force_range_n: tuple[float, float]
+    frame_t_s: list[float] = Field(default_factory=list, description="capture time of each kept frame (the slices of H_US, in order)")
 
 
 class Acquire(State):
@@ -61,17 +65,44 @@ class Acquire(State):
 
     def run(self, ctx: Context) -> str:
         p: AcquireParams = self.params  # type: ignore[assignment]
+        rec = liver_recording(ctx)
+        centre = np.asarray(ctx.get("p_branch"), dtype=float)
+        xs = centre[0] + np.linspace(-p.length_mm / 2, p.length_mm / 2, p.n_frames)
+        sweep = self._sweep(ctx, centre, xs)
+        ctx.set("acquired_slices", len(sweep.masks))
+        if len(sweep.masks) < p.min_frames:
+            ctx.log(f"only {len(sweep.masks)} frames on the body (need {p.min_frames})", level="WARN")
+            return "too_few"
+        z = float(np.mean(sweep.heights))
+        poses = [probe_down_pose(np.array([x, centre[1], z])) for x in sweep.kept_x]
+        h_us = stack_masks(np.stack(sweep.masks), poses, sweep.spacing_mm, fan=sweep.fan)
+        ctx.set("h_us", h_us)
+        rec.h_us(h_us)
+        ctx.set("acquired_frames", np.stack(sweep.images))
+        forces = sweep.forces
+        ctx.set(
+            "acquisition",
+            Acquisition(
+                frames=len(sweep.masks),
+                planned=p.n_frames,
+                x_range_mm=(sweep.kept_x[0], sweep.kept_x[-1]),
+                spacing_mm=float(xs[1] - xs[0]),
+                stopped_early=sweep.stopped,
+                mean_force_n=float(np.mean(forces)),
+                force_range_n=(float(np.min(forces)), float(np.max(forces))),
+                frame_t_s=sweep.times_s,
+            ),
+        )
+        ctx.log(f"acquired {len(sweep.masks)} frames, force {np.min(forces):.1f}-{np.max(forces):.1f} N")
+        return "done"
+
+    def _sweep(self, ctx: Context, centre: np.ndarray, xs: np.ndarray) -> "_Sweep":
+        """Algorithm 3's loop: stop and shoot at each x, keep the frames on the body, segmented."""
+        p: AcquireParams = self.params  # type: ignore[assignment]
         rig = rig_of(ctx)
         rec = liver_recording(ctx)
         segmenter = make_segmenter(p.segmenter, "full")
-        centre = np.asarray(ctx.get("p_branch"), dtype=float)
-        xs = centre[0] + np.linspace(-p.length_mm / 2, p.length_mm / 2, p.n_frames)
-        masks: list[np.ndarray] = []
-        images: list[np.ndarray] = []
-        kept_x: list[float] = []
-        heights: list[float] = []
-        forces: list[float] = []
-        stopped: list[str] = []
+        out = _Sweep()
         seen_hv = False
         moves = BodyMoves(ctx, p.motion)
         for x in xs:
@@ -83,40 +114,37 @@ class Acquire(State):
             collapsed = p.collapse_area_px > 0 and seen_hv and area < p.collapse_area_px
             if dark or collapsed:
                 ctx.log(f"frame at x {x - centre[0]:+.1f} mm not kept ({'dark' if dark else 'HV collapsed'})", level="DEBUG")
-                if kept_x:  # the far side: stop here
-                    stopped.append(f"+x side at {x - centre[0]:+.1f} mm ({'off the body' if dark else 'HV collapsed'})")
+                if out.kept_x:  # the far side: stop here
+                    out.stopped.append(f"+x side at {x - centre[0]:+.1f} mm ({'off the body' if dark else 'HV collapsed'})")
                     break
                 continue  # the near side: not on the body yet
             seen_hv = seen_hv or area >= max(1, p.collapse_area_px)
             rec.us_frame(frame, mask)  # one frame and one mask per slice of H_US
-            masks.append(mask)
-            images.append(frame.image)
-            kept_x.append(float(x))
-            heights.append(float(frame.T_base_from_probe[2, 3]))
-            forces.append(frame.force_n)
-        if len(kept_x) and kept_x[0] > xs[0] + 1e-6:
-            stopped.insert(0, f"-x side at {kept_x[0] - centre[0]:+.1f} mm (off the body)")
-        ctx.set("acquired_slices", len(masks))
-        if len(masks) < p.min_frames:
-            ctx.log(f"only {len(masks)} frames on the body (need {p.min_frames})", level="WARN")
-            return "too_few"
-        z = float(np.mean(heights))
-        poses = [probe_down_pose(np.array([x, centre[1], z])) for x in kept_x]
-        h_us = stack_masks(np.stack(masks), poses, frame.spacing_mm, fan=frame.fan)
-        ctx.set("h_us", h_us)
-        rec.h_us(h_us)
-        ctx.set("acquired_frames", np.stack(images))
-        ctx.set(
-            "acquisition",
-            Acquisition(
-                frames=len(masks),
-                planned=p.n_frames,
-                x_range_mm=(kept_x[0], kept_x[-1]),
-                spacing_mm=float(xs[1] - xs[0]),
-                stopped_early=stopped,
-                mean_force_n=float(np.mean(forces)),
-                force_range_n=(float(np.min(forces)), float(np.max(forces))),
-            ),
-        )
-        ctx.log(f"acquired {len(masks)} frames, force {np.min(forces):.1f}-{np.max(forces):.1f} N")
-        return "done"
+            out.keep(frame, mask, float(x))
+        if len(out.kept_x) and out.kept_x[0] > xs[0] + 1e-6:
+            out.stopped.insert(0, f"-x side at {out.kept_x[0] - centre[0]:+.1f} mm (off the body)")
+        return out
+
+
+@dataclass
+class _Sweep:
+    """What a sweep kept: per slice its mask, image, x, height, force and capture time."""
+
+    masks: list[np.ndarray] = field(default_factory=list)
+    images: list[np.ndarray] = field(default_factory=list)
+    kept_x: list[float] = field(default_factory=list)
+    heights: list[float] = field(default_factory=list)
+    forces: list[float] = field(default_factory=list)
+    times_s: list[float] = field(default_factory=list)
+    stopped: list[str] = field(default_factory=list)
+    spacing_mm: tuple[float, float] = (0.0, 0.0)
+    fan: FanGeometry | None = None
+
+    def keep(self, frame: UsFrame, mask: np.ndarray, x_mm: float) -> None:
+        self.masks.append(mask)
+        self.images.append(frame.image)
+        self.kept_x.append(x_mm)
+        self.heights.append(float(frame.T_base_from_probe[2, 3]))
+        self.forces.append(frame.force_n)
+        self.times_s.append(frame.t_s)
+        self.spacing_mm, self.fan = frame.spacing_mm, frame.fan

@@ -6,8 +6,9 @@ train`` reads (:mod:`liverfsm.vision.rig_dataset`).
 The grid is centred on the contact point p0 (Contact) and walked row by row in a serpentine,
 stop-and-shoot, holding the contact force (the motion helpers of :mod:`liverfsm.states.motion`,
 so every move is under the mission's watchdogs). Each finished row is written as one shard,
-so a run stopped early keeps its rows. On the sim the twin's truth label of each frame is
-stored beside it (``truth_labels``) for scoring auto-labels only; nothing here reads it.
+so a run stopped early keeps its rows. On the sim the run's observer adds the twin's truth
+label of each frame to the shards when the scan ends (``truth_labels``), for scoring
+auto-labels only; nothing here reads it.
 """
 
 from __future__ import annotations
@@ -69,8 +70,6 @@ class GridScan(State):
             folder = Path(ctx.recorder.run_dir) / folder
         p0 = np.asarray(ctx.get("contact").p0_mm, dtype=float)
         xy = grid_positions_xy(p0[:2] + np.asarray(p.centre_offset_mm), p.grid, p.spacing_mm, 0.0).reshape(p.grid[0], p.grid[1], 2)
-        # evaluation only: the twin's label of the plane the probe really images (None on hardware)
-        truth_label = getattr(rig.probe, "label_image", None) if rig.truth is not None else None
         moves = BodyMoves(ctx, p.motion)
         writer: RigDatasetWriter | None = None
         forces: list[float] = []
@@ -78,7 +77,7 @@ class GridScan(State):
         rows_written = 0
         for row in range(p.grid[0]):
             nodes = xy[row] if row % 2 == 0 else xy[row][::-1]  # serpentine: short moves between rows
-            images, poses, row_forces, times, truths = [], [], [], [], []
+            images, poses, row_forces, times = [], [], [], []
             try:
                 for x, y in nodes:
                     ctx.check()
@@ -90,14 +89,12 @@ class GridScan(State):
                     poses.append(frame.T_base_from_probe)
                     row_forces.append(frame.force_n)
                     times.append(frame.t_s)
-                    if truth_label is not None:
-                        truths.append(truth_label())
             except ContactLost as exc:
                 stopped = f"row {row}: {exc}"
             if images:
                 if writer is None:
                     writer = RigDatasetWriter(folder, images[0].shape, frame.spacing_mm, p.session, type(rig).__name__)
-                writer.add_row(row, images, poses, row_forces, times, truths if truth_label is not None else None)
+                writer.add_row(row, images, poses, row_forces, times)
                 rows_written += 1
                 forces.extend(row_forces)
                 ctx.log(f"grid row {row + 1}/{p.grid[0]}: {len(images)} frames saved", level="DEBUG" if p.grid[0] <= 10 else "INFO")

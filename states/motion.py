@@ -9,7 +9,7 @@ frame is never paired with a stale pose.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -263,18 +263,6 @@ def column_direction(frame: UsFrame) -> np.ndarray:
 def mask_centre_col(mask: np.ndarray) -> float | None:
     cols = np.nonzero(mask)[1]
     return float(cols.mean()) if cols.size else None
-
-
-def true_probe_pose(rig: Rig) -> np.ndarray | None:
-    """The twin's truth of where the probe really is (None on real hardware); for reporting only.
-
-    The twin's probe renders from a truth source (the sim arm, or on a hardware-in-the-loop run
-    the twin's view of the real arm), so it is asked, not the robot.
-    """
-    arm: Any = getattr(rig.probe, "arm", None)
-    if rig.truth is None or arm is None:
-        return None
-    return np.asarray(arm.true_probe_pose(), dtype=float)
 
 
 def average_force_n(rig: Rig, seconds: float, samples: int = 10) -> float:

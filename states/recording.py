@@ -61,6 +61,7 @@ import cv2
 import numpy as np
 import rerun as rr
 import SimpleITK as sitk
+from pydantic import BaseModel
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import RgbdFrame, Rig, RobotTick, UsFrame
@@ -354,14 +355,15 @@ class LiverRecording:
             self.recorder.log("world/h_us", rr.Points3D(mask_points_mm(image), radii=0.35, colors=H_US_COLOR))  # type: ignore[union-attr]
 
     def registration(
-        self, result: Any, hv: sitk.Image, R_base_from_ct_prior: np.ndarray, targets_ct: np.ndarray | None, truth: Any = None, summary: dict[str, Any] | None = None
+        self, result: Any, hv: sitk.Image, R_base_from_ct_prior: np.ndarray, targets_ct: np.ndarray | None, summary: BaseModel | None = None
     ) -> None:
         """The CT HV in the base frame before (centroids + prior) and after registration, the targets per kind, the metrics.
 
         ``result`` is a :class:`liverfsm.vision.register.RegistrationResult`; "before" is the
         mapping its before-overlap is measured at (H' = H_US moved onto the CT centroid, prior
-        orientation only). ``summary`` is summary.json's registration section (its TRE and
-        probe-frame error on the sim). The 3D eye is re-framed on the CT HV in the base frame.
+        orientation only). ``summary`` is summary.json's registration section as stored (on the
+        sim the observer has added its TRE and probe-frame error). The 3D eye is re-framed on the
+        CT HV in the base frame.
         """
         if not self.on:
             return
@@ -380,13 +382,17 @@ class LiverRecording:
         if targets_ct is not None and len(targets_ct):
             r.log("world/ct/targets", target_points(targets_ct, "ct"))
             r.log("world/targets/g_hat", target_points(apply(result.T(), targets_ct), "g_hat"))
-            if truth is not None:
-                r.log("world/targets/truth", target_points(truth.ct_to_base(targets_ct), "truth"))
-        r.log("registration/metrics", rr.TextDocument(registration_markdown(result, summary), media_type=rr.MediaType.MARKDOWN))
+        section = summary.model_dump(mode="json", exclude_none=True) if summary is not None else None
+        r.log("registration/metrics", rr.TextDocument(registration_markdown(result, section), media_type=rr.MediaType.MARKDOWN))
         framed = apply(result.T(), points)  # the CT HV in the base frame, and the skin above it (the US plane)
         if self._body_mm is not None:
             framed = np.vstack([framed, self._body_mm + [0.0, 0.0, 10.0]])
         r.send_blueprint(liver_blueprint((framed.min(axis=0), framed.max(axis=0)), self._force_limit_n))
+
+    def true_targets(self, points_mm: np.ndarray) -> None:
+        """The sim's true target positions (base frame), logged by the run's truth observer."""
+        if self.on and len(points_mm):
+            self.recorder.log("world/targets/truth", target_points(np.asarray(points_mm, dtype=float), "truth"))  # type: ignore[union-attr]
 
     def slice_scores(self, index: int, abscissa_mm: Sequence[float], scores: Sequence[float], chosen_mm: float | None = None) -> None:
         """A target's slice-matching score curve (per offset in sweep mode, per sweep x in single mode) and the chosen abscissa.

@@ -15,16 +15,14 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-import SimpleITK as sitk
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
-from liverfsm.geometry import apply, centroid_mm
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.body_surface import DEFAULT_CELL_MM, SkinParams, ct_skin_surface
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.metrics import OverlapMetrics
-from liverfsm.vision.register import RegistrationResult, RegistrationSettings, best_settings, overlap_under, paper_settings, register
+from liverfsm.vision.register import RegistrationResult, best_settings, paper_settings, register
 from liverfsm.vision.volume import hv_volume_from_labels
 
 # Patient supine with the feet towards +x: CT L -> base +y, P -> base -z, S -> base -x.
@@ -70,9 +68,9 @@ class Register(State):
             f"registration ({result.method}): Dice {result.before.dice:.2f} -> {result.after.dice:.2f}, "
             f"quality {result.quality:.2f}, {result.wall_time_s:.1f} s"
         )
-        section = report_registration(ctx, result, result.method, at_truth=_overlap_at_truth(ctx, hv, settings))
+        report = ctx.report("registration", registration_report(ctx, result))
         targets = np.asarray(ctx.get("targets"), dtype=float) if "targets" in ctx else None
-        rec.registration(result, hv, np.asarray(p.R_base_from_ct), targets, getattr(ctx.resources, "truth", None), section)
+        rec.registration(result, hv, np.asarray(p.R_base_from_ct), targets, report)
         if result.quality < p.min_quality:
             ctx.log(f"poor fit: quality {result.quality:.2f} < {p.min_quality}", level="WARN")
             return "poor_fit"
@@ -81,54 +79,33 @@ class Register(State):
         return "done"
 
 
-def _overlap_at_truth(ctx: Context, hv: sitk.Image, settings: RegistrationSettings) -> OverlapMetrics | None:
-    """On the twin: the overlap under the mapping the probe's images really obey (the Dice ceiling)."""
-    truth = getattr(ctx.resources, "truth", None)
-    if truth is None or not hasattr(truth, "T_seen_from_true"):
-        return None
-    h_us = ctx.get("h_us")
-    T_seen = truth.T_seen_from_true(centroid_mm(h_us)) @ truth.T_base_from_ct
-    return overlap_under(h_us, hv, T_seen, settings)
+class RegistrationReport(BaseModel):
+    """summary.json's ``registration``: the paper's before/after overlap of one registration.
 
-
-def report_registration(ctx: Context, result: Any, method: str, at_truth: OverlapMetrics | None = None, **extra: float) -> dict[str, Any]:
-    """summary.json's ``registration`` (returned too): the paper's before/after overlap, and on the sim the TRE.
-
-    ``result`` is any registration result with ``before``, ``after``, ``quality``,
-    ``wall_time_s``, ``start_yaw_deg`` and ``T()`` (the vessel and the surface registrations).
+    Written by Register and SurfaceRegister; on the twin the run's observer extends it with the
+    errors against the truth (:class:`liverfsm.drivers.sim.truth_observer.ScoredRegistration`).
     """
-    section: dict[str, Any] = {
-        "method": method,
-        "attempt": ctx.attempt,
-        "before": result.before.model_dump(),
-        "after": result.after.model_dump(),
-        "quality": result.quality,
-        "wall_time_s": result.wall_time_s,
-        "start_yaw_deg": result.start_yaw_deg,
-        **extra,
-    }
-    if at_truth is not None:
-        section["at_truth"] = at_truth.model_dump()
-    truth = getattr(ctx.resources, "truth", None)
-    if truth is not None and "targets" in ctx:
-        targets = np.asarray(ctx.get("targets"), dtype=float)
-        estimates = apply(result.T(), targets)
-        true_mm = truth.ct_to_base(targets)
-        section["tre_mm"] = _error_stats(np.linalg.norm(estimates - true_mm, axis=1))
-        seen_by_probe = getattr(truth, "seen_by_probe", None)
-        if seen_by_probe is not None:  # the registration's own error: the probe's calibration error left out
-            seen = seen_by_probe(true_mm)
-            section["tre_probe_mm"] = _error_stats(np.linalg.norm(estimates - seen, axis=1))
-            section["calibration_error_mm"] = _error_stats(np.linalg.norm(seen - true_mm, axis=1))  # the TRE of a perfect registration
-    if ctx.recorder is not None:
-        ctx.recorder.set_section("registration", section)
-    return section
+
+    method: str = Field(description="the registration's method (its metric, or 'surface')")
+    attempt: int = Field(description="the state's attempt that made it (1: the first)")
+    before: OverlapMetrics
+    after: OverlapMetrics
+    quality: float
+    wall_time_s: float
+    start_yaw_deg: float
+    rms_mm: float | None = Field(None, description="surface registration: the ICP's RMS distance")
 
 
-def _error_stats(errors: np.ndarray) -> dict[str, Any]:
-    return {
-        "median": float(np.median(errors)),
-        "p90": float(np.percentile(errors, 90)),
-        "max": float(errors.max()),
-        "per_target": errors.tolist(),
-    }
+def registration_report(ctx: Context, result: Any, method: str | None = None, rms_mm: float | None = None) -> RegistrationReport:
+    """The report of ``result``: any registration result with ``before``, ``after``, ``quality``,
+    ``wall_time_s``, ``start_yaw_deg`` and ``method`` (the vessel and the surface registrations)."""
+    return RegistrationReport(
+        method=method or result.method,
+        attempt=ctx.attempt,
+        before=result.before,
+        after=result.after,
+        quality=result.quality,
+        wall_time_s=result.wall_time_s,
+        start_yaw_deg=result.start_yaw_deg,
+        rms_mm=rms_mm,
+    )

@@ -16,9 +16,6 @@ possibly still pressing on the body: the operator must free it.
 
 from __future__ import annotations
 
-import math
-from typing import Any
-
 import numpy as np
 from pydantic import BaseModel, Field
 
@@ -26,7 +23,7 @@ from liverfsm.context import Context
 from liverfsm.drivers.safety import MAX_SPEED_IN_CONTACT_MM_S, WORKSPACE_MAX_MM, full_retract_s
 from liverfsm.plugin import State, StateParams
 from liverfsm.drivers.base import Rig
-from liverfsm.states.motion import known_surface, rig_of, true_probe_pose
+from liverfsm.states.motion import known_surface, rig_of
 
 
 class SafeRetractParams(StateParams):
@@ -80,36 +77,37 @@ class SafeRetract(State):
         position = robot.tcp_pose()[:3, 3]
         ctx.set("retracted_to_mm", position)
         ctx.log(f"retracted to {np.round(position, 1).tolist()}")
-        if ctx.recorder is not None:  # summary.json: where the arm ended, so a run's safety can be checked after it
-            ctx.recorder.set_section("retract", retract_section(rig, status.protective_stop))
+        ctx.report("retract", retract_report(rig, status.protective_stop))  # where the arm ended: a run's safety is checkable after it
         return "done"
 
 
 def report_unreachable(ctx: Context, detail: str) -> None:
     """No arm to move: record it (summary ``retract``, an event, the log) and raise :class:`ArmUnreachable`."""
     message = f"no arm to retract ({detail}): the controller stopped it where it was, the probe may still press on the body"
+    ctx.report("retract", RetractReport(arm_reachable=False, retracted=False, safety_normal=False, detail=detail))
     if ctx.recorder is not None:
-        ctx.recorder.set_section("retract", {"arm_reachable": False, "retracted": False, "safety_normal": False, "detail": detail})
         ctx.recorder.event("arm_unreachable", state=ctx.state_name, detail=detail)
     ctx.log(message, level="ERROR")
     raise ArmUnreachable(message)
 
 
-def retract_section(rig: Rig, cleared_protective_stop: bool) -> dict[str, Any]:
-    """The final pose (and, on the twin, the true tip's clearance above the body or table)."""
-    section: dict[str, Any] = {
-        "tcp_mm": [round(float(v), 3) for v in rig.robot.tcp_pose()[:3, 3]],
-        "cleared_protective_stop": bool(cleared_protective_stop),
-        "safety_normal": bool(rig.robot.safety_status().normal),
-        "arm_reachable": True,
-        "retracted": True,
-    }
-    T_true = true_probe_pose(rig)
-    surface = getattr(rig.truth, "surface_z_mm", None)
-    if T_true is not None and surface is not None:
-        x, y, z = (float(v) for v in T_true[:3, 3])
-        top = float(surface(x, y))
-        floor = float(getattr(rig.truth, "table_z_mm", 0.0))
-        section["true_tip_mm"] = [round(x, 3), round(y, 3), round(z, 3)]
-        section["clearance_mm"] = round(z - (top if math.isfinite(top) else floor), 3)
-    return section
+class RetractReport(BaseModel):
+    """summary.json's ``retract``: where the arm ended (on the twin the observer adds the true tip's clearance)."""
+
+    tcp_mm: list[float] | None = Field(None, description="the final probe tip, base frame, as the robot reports it")
+    cleared_protective_stop: bool | None = None
+    safety_normal: bool
+    arm_reachable: bool
+    retracted: bool
+    detail: str | None = Field(None, description="why the arm could not be reached")
+
+
+def retract_report(rig: Rig, cleared_protective_stop: bool) -> RetractReport:
+    """The final pose and the controller's safety status."""
+    return RetractReport(
+        tcp_mm=[round(float(v), 3) for v in rig.robot.tcp_pose()[:3, 3]],
+        cleared_protective_stop=bool(cleared_protective_stop),
+        safety_normal=bool(rig.robot.safety_status().normal),
+        arm_reachable=True,
+        retracted=True,
+    )

@@ -28,7 +28,7 @@ from liverfsm.plugin import State, StateParams
 from liverfsm.states.body_surface import DEFAULT_CELL_MM, SkinParams, body_points_mm, ct_skin_surface, skin_points_ct
 from liverfsm.states.contact import HSV, body_mask
 from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, rig_of
-from liverfsm.states.register import SUPINE_FEET_PLUS_X, report_registration
+from liverfsm.states.register import SUPINE_FEET_PLUS_X, registration_report
 from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
 from liverfsm.vision.register import resample_crop
 from liverfsm.vision.volume import hv_volume_from_labels
@@ -198,7 +198,7 @@ class SurfaceRegister(State):
         )
         ctx.set("registration", result)
         ctx.log(f"surface registration: RMS {rms:.2f} mm, quality {quality:.2f}, HV Dice {result.before.dice:.2f} -> {result.after.dice:.2f}")
-        report_registration(ctx, result, "surface", rms_mm=result.rms_mm)
+        ctx.report("registration", registration_report(ctx, result, "surface", rms_mm=result.rms_mm))
         if quality < p.min_quality:
             return "poor_fit"
         ctx.set("T_base_from_ct", T_base_from_ct)

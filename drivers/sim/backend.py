@@ -29,6 +29,7 @@ from liverfsm.drivers.sim.profiles import ProfileName, SimProfile, sim_profile
 from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot
 from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
 from liverfsm.drivers.sim.scan_day import scan_day_phantom
+from liverfsm.drivers.sim.truth import TwinTruth
 from liverfsm.drivers.sim.world import (
     CalibrationError,
     PlacementRanges,
@@ -67,6 +68,10 @@ class SimSettings(BaseModel):
     count_computation: bool = Field(
         True, description="advance the mission clock by computations' wall time (a registration: the patient waits); "
         "false makes a run independent of the machine's speed (the evaluation)",
+    )
+    label_acquisitions: bool = Field(
+        False, description="evaluation only: observers keep the twin's HV masks of every frame an Acquire state takes "
+        "(the segmentation experiment; about 40 ms a frame)",
     )
     camera_frame_time_s: float = Field(1.0 / 30.0, ge=0, description="mission time one camera capture takes")
     placement: PlacementRanges | None = Field(None, description="override the profile's placement ranges")
@@ -401,8 +406,8 @@ class SimRig(Rig):
 
     @property
     def world(self) -> SimWorld:
-        assert isinstance(self.truth, SimWorld)
-        return self.truth
+        assert isinstance(self.truth, TwinTruth)
+        return self.truth.world
 
 
 def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs | None) -> SimRig:
@@ -466,7 +471,7 @@ def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs
         probe=probe,
         clock=clock,
         calibration=calibration,
-        truth=world,
+        truth=TwinTruth(world, probe, settings.label_acquisitions),
         faults=faults,
         profile=profile,
         settings=settings,

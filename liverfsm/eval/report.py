@@ -222,8 +222,8 @@ def write_report(results: EvalResults, path: Path, plots: list[str], command: st
         "(`drivers.seed = --seed + trial`). The grid targets go in as `inputs.targets={file: targets.csv}`.",
         "- Contact..Acquire runs once per trial and every method resumes from its checkpoint "
         "(`Engine(resume_from=, resume_at=)`); Register runs once per variant (`best` serves `default` and `no_slice_match`).",
-        "- Acquire runs as `liverfsm.eval.labelled_acquire:LabelledAcquire` (the same state, also keeping the sim's truth "
-        "masks of its frames) when the segmentation experiment is on.",
+        "- With the segmentation experiment on, every run of a trial has `drivers.label_acquisitions=true`: the twin's truth "
+        "observer keeps the truth masks of Acquire's frames (`truth/Acquire.npz`); the mission's Acquire is unchanged.",
         f"- Overrides on every run: `{' '.join(TIMEOUTS)}` (the mission's limits are sized for its 6 default targets, and "
         "count wall time too, which a loaded machine must not change), and "
         f"`{' '.join(DETERMINISTIC)}` (Register's wall time would advance the sim's clock and, through the force sensor's "

@@ -2,8 +2,9 @@
 
 The paper annotated the 64 frames of each of 10 acquisitions by hand and reported precision,
 recall and Dice (appendix definitions) of the full-vessel and the branching-point models.
-Here the twin's label images at the same true poses are the annotation
-(:mod:`liverfsm.eval.labelled_acquire`), and the scores are per-frame means, as the paper's.
+Here the twin's label images at the same true poses are the annotation (the truth observer's
+``truth/Acquire.npz``: :mod:`liverfsm.drivers.sim.truth_observer`), and the scores are
+per-frame means, as the paper's.
 """
 
 from __future__ import annotations

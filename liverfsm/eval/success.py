@@ -3,7 +3,7 @@
 For scan range eps the Image state takes frames every 1 mm at r_x - eps, ..., r_x + eps. A
 target is found when one image plane lies within 0.5 mm of the target's true plane and the
 target is in the field of view. The evaluation images each target once, at r_x, and reads the
-true distance d of that plane from the target (poses.json, from the probe's true pose): the
+true distance d of that plane from the target (summary.json, from the probe's true pose): the
 other frames would sit at whole millimetres from it, so some frame lies within 0.5 mm of the
 target exactly when d <= eps + 0.5 (for eps on a 0.5 mm grid, where the frames are
 symmetric about r_x). The arm's repeatability (0.1 mm on bench) is the only thing the
@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-FOUND_WITHIN_MM = 0.5
+from liverfsm.drivers.sim.truth_observer import FOUND_WITHIN_MM
 EPS_CURVE_MM: tuple[float, ...] = tuple(float(e) for e in np.arange(0.0, 10.01, 0.5))
 HEADLINE_EPS_MM: tuple[float, ...] = (1.0, 3.0, 5.0, 9.0)
 

@@ -2,8 +2,9 @@
 
 The mission runs in pieces that share checkpoints (``Engine(resume_from=, resume_at=)``):
 
-1. ``prefix``: Contact .. Acquire once (Acquire keeps the truth labels for the segmentation
-   experiment), stopped by a route override through a zero wait ``Hold``;
+1. ``prefix``: Contact .. Acquire once (the twin's observer keeps the truth masks of Acquire's
+   frames for the segmentation experiment: ``truth/Acquire.npz``), stopped by a route override
+   through a zero wait ``Hold``;
 2. ``reg_<variant>``: resumed at Register, once per Register variant the methods need
    (best, paper, surface), stopped the same way: the registration experiment;
 3. ``tgt_<method>``: resumed at SliceMatch from that variant's checkpoint with the method's
@@ -11,6 +12,8 @@ The mission runs in pieces that share checkpoints (``Engine(resume_from=, resume
    target-imaging experiment.
 
 Everything is deterministic from the seed, so a trial gives the same numbers in any process.
+The scores are read back from each run's summary.json as the models that wrote them (the
+states' reports, extended with the truth by :mod:`liverfsm.drivers.sim.truth_observer`).
 """
 
 from __future__ import annotations
@@ -33,12 +36,17 @@ from liverfsm.engine import CHECKPOINT_DIR, Engine, RunResult
 from liverfsm.eval.methods import METHODS, REGISTRATIONS, registrations_for
 from liverfsm.eval.segmentation import SegmentationScores, score_segmentation
 from liverfsm.eval.success import EPS_CURVE_MM, success_curve
+from liverfsm.drivers.sim.truth_observer import ScoredRegistration, ScoredTarget, plane_distance_mm
 from liverfsm.mission import load_mission
-from liverfsm.states.image import plane_distance_mm
+from liverfsm.record import Summary
+from liverfsm.states.transfer_log import TransferSection
 from liverfsm.vision.segment import package_weights_exist
 
 GRID_SHAPE = (10, 10)  # the paper's grid: 10 left-right x 10 inferior-superior
-LABELLED_ACQUIRE = "liverfsm.eval.labelled_acquire:LabelledAcquire"
+ACQUIRE = "Acquire"  # the mission's acquisition state: its frames' truth masks are truth/Acquire.npz
+# The twin's observer keeps the truth masks of Acquire's frames for the segmentation experiment.
+# A drivers setting, so on every run of the trial: a resumed run's drivers match its checkpoint's.
+LABEL_ACQUISITIONS = ["drivers.label_acquisitions=true"]
 # The mission's timeouts are sized for its handful of default targets on an idle machine, and
 # they count wall time as well as mission time: 100 targets take SliceMatch and Image past
 # 900 s of mission time, and a loaded machine takes the paper's registration past 180 s of wall
@@ -155,35 +163,36 @@ def grid_targets_ct_mm(seed: int, n_targets: int) -> np.ndarray:
     return grid[idx]
 
 
-def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from: Path | None = None, resume_at: str | None = None) -> tuple[RunResult, dict[str, Any]]:
+def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from: Path | None = None, resume_at: str | None = None) -> tuple[RunResult, Summary]:
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
-    mission = load_mission(spec.mission, [*TIMEOUTS, *DETERMINISTIC, *spec.overrides, *overrides])
+    labels = LABEL_ACQUISITIONS if spec.segmentation else []
+    mission = load_mission(spec.mission, [*TIMEOUTS, *DETERMINISTIC, *labels, *spec.overrides, *overrides])
     options = RunOptions(seed=spec.seed, profile=spec.profile, run_dir=folder)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the segmenter fallback, once per state
         result = Engine(mission, folder, options=options, record=False, resume_from=resume_from, resume_at=resume_at).run()
     if result.exit_code in (130, 143):  # Ctrl-C / SIGTERM: stop the trial, keep what is cached
         raise KeyboardInterrupt(f"{folder.name}: {result.reason}")
-    summary = json.loads((folder / "summary.json").read_text())
-    return result, summary
+    return result, Summary.model_validate_json((folder / "summary.json").read_text())
 
 
-def _record(name: str, result: RunResult, summary: dict[str, Any]) -> RunRecord:
+def _record(name: str, result: RunResult, summary: Summary) -> RunRecord:
+    transfers = getattr(summary, "transfers", None)
     return RunRecord(
         name=name,
         outcome=result.outcome,
         final_state=result.final_state,
         reason=result.reason,
-        wall_s=float(summary.get("wall_s") or 0.0),
-        states=[StateTime(name=s["name"], outcome=s.get("outcome"), duration_s=s.get("duration_s"), wall_s=s.get("wall_s")) for s in summary["states"]],
-        transfer_peak_force_n=(summary.get("transfers") or {}).get("peak_force_n"),
+        wall_s=float(summary.wall_s or 0.0),
+        states=[StateTime(name=s.name, outcome=s.outcome, duration_s=s.duration_s, wall_s=s.wall_s) for s in summary.states],
+        transfer_peak_force_n=TransferSection.model_validate(transfers).peak_force_n if transfers else None,
     )
 
 
-def _completed(summary: dict[str, Any], state: str) -> bool:
-    return any(s["name"] == state and s.get("outcome") == "done" for s in summary["states"])
+def _completed(summary: Summary, state: str) -> bool:
+    return any(s.name == state and s.outcome == "done" for s in summary.states)
 
 
 def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
@@ -199,110 +208,117 @@ def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
         segmenter={m: ("unet" if package_weights_exist(m) else "classical") for m in ("full", "branch")},  # type: ignore[arg-type]
         prefix_ok=False,
     )
-
-    # 1. Contact .. Acquire
-    prefix_dir = folder / "prefix"
-    prefix_set = [*base, *stop_after("Acquire", "Register")]
-    if spec.segmentation:
-        prefix_set.append(f"states.Acquire.plugin={LABELLED_ACQUIRE}")
-    result, summary = _engine_run(spec, prefix_dir, prefix_set)
-    out.runs.append(_record("prefix", result, summary))
-    out.prefix_ok = result.outcome == "success" and _completed(summary, "Acquire")
-    if not out.prefix_ok:
+    prefix_dir = _run_prefix(spec, folder, base, out)
+    if out.prefix_ok:
+        reg_dirs = _run_registrations(spec, folder, base, prefix_dir, out)
+        _run_targets(spec, folder, base, reg_dirs, len(grid), out)
+    else:
         out.registration = {v: RegistrationScores(variant=v, ok=False) for v in registrations_for(spec.methods)} if spec.registration or spec.targets else {}
         out.targets = {m: _missed(m, len(grid)) for m in spec.methods} if spec.targets else {}
-        out.wall_s, out.cpu_s = time.monotonic() - t0, time.process_time() - c0
-        return out
-    values = load_values(prefix_dir / CHECKPOINT_DIR)
-    out.acquired_frames = int(values.get("acquired_slices", 0))
-    if spec.segmentation and "acquired_labels_full" in values:
-        frames = values["acquired_frames"]
-        out.segmentation = [
-            score_segmentation("full", frames, values["acquired_labels_full"]),
-            score_segmentation("branch", frames, values["acquired_labels_branch"]),
-        ]
-    del values
-
-    # 2. Register, once per variant
-    reg_dirs: dict[str, Path] = {}
-    if spec.registration or spec.targets:
-        for variant in registrations_for(spec.methods):
-            reg_dir = folder / f"reg_{variant}"
-            result, summary = _engine_run(spec, reg_dir, [*base, *REGISTRATIONS[variant], *stop_after("Register", "SliceMatch")], prefix_dir, "Register")
-            out.runs.append(_record(f"reg_{variant}", result, summary))
-            scores = _registration_scores(variant, summary, _completed(summary, "Register"))
-            out.registration[variant] = scores
-            if scores.ok:
-                reg_dirs[variant] = reg_dir
-
-    # 3. SliceMatch, Image, Lift, once per method
-    if spec.targets:
-        image_set = ["states.Image.params.eps_mm=0", "states.Image.params.save_png=true"]
-        for name in spec.methods:
-            m = METHODS[name]
-            if m.registration not in reg_dirs:
-                out.targets[name] = _missed(name, len(grid))
-                continue
-            tgt_dir = folder / f"tgt_{name}"
-            result, summary = _engine_run(
-                spec, tgt_dir, [*base, *REGISTRATIONS[m.registration], *m.slice_match, *image_set], reg_dirs[m.registration], "SliceMatch"
-            )
-            out.runs.append(_record(f"tgt_{name}", result, summary))
-            out.targets[name] = _target_scores(name, tgt_dir, summary, result.outcome == "success", len(grid))
     out.wall_s, out.cpu_s = time.monotonic() - t0, time.process_time() - c0
     return out
+
+
+def _run_prefix(spec: TrialSpec, folder: Path, base: list[str], out: TrialResult) -> Path:
+    """1. Contact .. Acquire, and the segmentation experiment on Acquire's frames."""
+    prefix_dir = folder / "prefix"
+    prefix_set = [*base, *stop_after(ACQUIRE, "Register")]
+    result, summary = _engine_run(spec, prefix_dir, prefix_set)
+    out.runs.append(_record("prefix", result, summary))
+    out.prefix_ok = result.outcome == "success" and _completed(summary, ACQUIRE)
+    if not out.prefix_ok:
+        return prefix_dir
+    values = load_values(prefix_dir / CHECKPOINT_DIR)
+    out.acquired_frames = int(values.get("acquired_slices", 0))
+    masks = prefix_dir / "truth" / f"{ACQUIRE}.npz"
+    if spec.segmentation and masks.is_file():
+        frames = values["acquired_frames"]
+        with np.load(masks) as truth:
+            out.segmentation = [score_segmentation("full", frames, truth["full"]), score_segmentation("branch", frames, truth["branch"])]
+    return prefix_dir
+
+
+def _run_registrations(spec: TrialSpec, folder: Path, base: list[str], prefix_dir: Path, out: TrialResult) -> dict[str, Path]:
+    """2. Register, once per variant the methods need: the registration experiment."""
+    reg_dirs: dict[str, Path] = {}
+    if not (spec.registration or spec.targets):
+        return reg_dirs
+    for variant in registrations_for(spec.methods):
+        reg_dir = folder / f"reg_{variant}"
+        result, summary = _engine_run(spec, reg_dir, [*base, *REGISTRATIONS[variant], *stop_after("Register", "SliceMatch")], prefix_dir, "Register")
+        out.runs.append(_record(f"reg_{variant}", result, summary))
+        scores = _registration_scores(variant, summary, _completed(summary, "Register"))
+        out.registration[variant] = scores
+        if scores.ok:
+            reg_dirs[variant] = reg_dir
+    return reg_dirs
+
+
+def _run_targets(spec: TrialSpec, folder: Path, base: list[str], reg_dirs: dict[str, Path], n_targets: int, out: TrialResult) -> None:
+    """3. SliceMatch, Image (one frame per target, at r_x) and Lift, once per method."""
+    if not spec.targets:
+        return
+    image_set = ["states.Image.params.eps_mm=0", "states.Image.params.save_png=true"]
+    for name in spec.methods:
+        m = METHODS[name]
+        if m.registration not in reg_dirs:
+            out.targets[name] = _missed(name, n_targets)
+            continue
+        tgt_dir = folder / f"tgt_{name}"
+        result, summary = _engine_run(
+            spec, tgt_dir, [*base, *REGISTRATIONS[m.registration], *m.slice_match, *image_set], reg_dirs[m.registration], "SliceMatch"
+        )
+        out.runs.append(_record(f"tgt_{name}", result, summary))
+        out.targets[name] = _target_scores(name, tgt_dir, summary, result.outcome == "success", n_targets)
 
 
 def _missed(method: str, n: int) -> TargetScores:
     return TargetScores(method=method, ok=False, success=[0.0] * len(EPS_CURVE_MM), targets=[TargetScore(index=i) for i in range(n)])
 
 
-def _registration_scores(variant: str, summary: dict[str, Any], ok: bool) -> RegistrationScores:
-    reg = summary.get("registration") or {}
-    tre = reg.get("tre_mm") or {}
-    tre_probe = reg.get("tre_probe_mm") or {}
-    keys = ("precision", "recall", "dice")
-    return RegistrationScores(
-        variant=variant,
-        ok=ok,
-        method=reg.get("method"),
-        before={k: float(reg["before"][k]) for k in keys} if "before" in reg else None,
-        after={k: float(reg["after"][k]) for k in keys} if "after" in reg else None,
-        at_truth={k: float(reg["at_truth"][k]) for k in keys} if "at_truth" in reg else None,
-        quality=reg.get("quality"),
-        attempts=reg.get("attempt"),
-        tre_median_mm=tre.get("median"),
-        tre_p90_mm=tre.get("p90"),
-        tre_per_target_mm=list(tre.get("per_target", [])),
-        tre_probe_median_mm=tre_probe.get("median"),
-        tre_probe_p90_mm=tre_probe.get("p90"),
-        tre_probe_per_target_mm=list(tre_probe.get("per_target", [])),
-        calibration_error_per_target_mm=list((reg.get("calibration_error_mm") or {}).get("per_target", [])),
-        wall_s=float(summary.get("wall_s") or 0.0),
-    )
+def _overlap(metrics: Any) -> dict[str, float] | None:
+    return {k: float(getattr(metrics, k)) for k in ("precision", "recall", "dice")} if metrics is not None else None
 
 
-def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool, n: int) -> TargetScores:
-    """Per target: the true plane distance of the frame at r_x (poses.json) and whether it is in view."""
-    if not ok or not summary.get("targets"):
+def _registration_scores(variant: str, summary: Summary, ok: bool) -> RegistrationScores:
+    reg = ScoredRegistration.model_validate(summary.registration) if summary.registration else None
+    scores = RegistrationScores(variant=variant, ok=ok, wall_s=float(summary.wall_s or 0.0))
+    if reg is None:
+        return scores
+    scores.method, scores.quality, scores.attempts = reg.method, reg.quality, reg.attempt
+    scores.before, scores.after, scores.at_truth = _overlap(reg.before), _overlap(reg.after), _overlap(reg.at_truth)
+    if reg.tre_mm is not None:
+        scores.tre_median_mm, scores.tre_p90_mm, scores.tre_per_target_mm = reg.tre_mm.median, reg.tre_mm.p90, list(reg.tre_mm.per_target)
+    if reg.tre_probe_mm is not None:
+        p = reg.tre_probe_mm
+        scores.tre_probe_median_mm, scores.tre_probe_p90_mm, scores.tre_probe_per_target_mm = p.median, p.p90, list(p.per_target)
+    if reg.calibration_error_mm is not None:
+        scores.calibration_error_per_target_mm = list(reg.calibration_error_mm.per_target)
+    return scores
+
+
+def _target_scores(method: str, run_dir: Path, summary: Summary, ok: bool, n: int) -> TargetScores:
+    """Per target: the true plane distance of the frame at r_x and whether it is in view (poses.json)."""
+    if not ok or not summary.targets:
         return _missed(method, n)
     scores = []
     spacing = _spacing(summary)
-    for t in summary["targets"]:
-        folder = run_dir / "images" / f"target_{t['index']:03d}"
+    for t in (ScoredTarget.model_validate(doc) for doc in summary.targets):
+        folder = run_dir / "images" / f"target_{t.index:03d}"
         poses = json.loads((folder / "poses.json").read_text())
-        centre = min(poses, key=lambda e: abs(e["offset_mm"]))
+        k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"]))
+        centre = poses[k]
         shape = cv2.imread(str(folder / centre["png"]), cv2.IMREAD_UNCHANGED).shape[:2]
-        _, inside = plane_distance_mm(np.asarray(centre["T_base_from_probe"]), np.asarray(t["truth_mm"]), shape, spacing)
+        _, inside = plane_distance_mm(np.asarray(centre["T_base_from_probe"]), np.asarray(t.truth_mm), shape, spacing)
         scores.append(
             TargetScore(
-                index=t["index"],
-                plane_distance_mm=centre.get("true_plane_distance_mm"),
+                index=t.index,
+                plane_distance_mm=t.true_plane_distance_mm[k] if k < len(t.true_plane_distance_mm) else None,
                 inside=inside,
-                plane_error_mm=t.get("plane_error_mm"),
-                registration_error_mm=t.get("registration_error_mm"),
-                registration_error_probe_mm=t.get("registration_error_probe_mm"),
-                error_mm=t.get("error_mm"),
+                plane_error_mm=t.plane_error_mm,
+                registration_error_mm=t.registration_error_mm,
+                registration_error_probe_mm=t.registration_error_probe_mm,
+                error_mm=t.error_mm,
             )
         )
     return TargetScores(
@@ -310,15 +326,15 @@ def _target_scores(method: str, run_dir: Path, summary: dict[str, Any], ok: bool
         ok=True,
         success=success_curve([s.plane_distance_mm for s in scores], [s.inside for s in scores]),
         targets=scores,
-        wall_s=float(summary.get("wall_s") or 0.0),
+        wall_s=float(summary.wall_s or 0.0),
     )
 
 
-def _spacing(summary: dict[str, Any]) -> tuple[float, float]:
+def _spacing(summary: Summary) -> tuple[float, float]:
     """The probe's pixel spacing (the sim profile's ultrasound settings)."""
     from liverfsm.drivers.sim.ultrasound import ultrasound_params_for
 
-    return tuple(float(v) for v in ultrasound_params_for(summary.get("profile") or "bench").spacing_mm)  # type: ignore[return-value]
+    return tuple(float(v) for v in ultrasound_params_for(summary.profile or "bench").spacing_mm)  # type: ignore[return-value]
 
 
 def finite(values: list[float | None]) -> list[float]:

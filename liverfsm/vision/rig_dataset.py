@@ -71,7 +71,7 @@ class RigDatasetWriter:
                 hash="",
             )
 
-    def add_row(self, row: int, images: list[np.ndarray], poses: list[np.ndarray], forces_n: list[float], times_s: list[float], truth_labels: list[np.ndarray] | None = None) -> Shard:
+    def add_row(self, row: int, images: list[np.ndarray], poses: list[np.ndarray], forces_n: list[float], times_s: list[float]) -> Shard:
         n = len(images)
         shape = (n, self.manifest.frame_rows, self.manifest.frame_cols)
         arrays: dict[str, Any] = {
@@ -83,8 +83,6 @@ class RigDatasetWriter:
             "T_base_from_probe": np.asarray(poses, float).reshape(n, 4, 4),
             "times_s": np.asarray(times_s, float),
         }
-        if truth_labels is not None:
-            arrays["truth_labels"] = np.stack(truth_labels).astype(np.uint8) if n else np.zeros(shape, np.uint8)
         name = f"session{self.session}_row{row:03d}.npz"
         shard = _shard_record(self.dir, name, arrays, self.session, self.backend, row, "none")
         self.manifest = _write_manifest(
@@ -92,6 +90,24 @@ class RigDatasetWriter:
             self.manifest.model_copy(update={"shards": [s for s in self.manifest.shards if s.file != name] + [shard], "seconds": round(time.perf_counter() - self.t0, 2)}),
         )
         return shard
+
+
+def add_truth_labels(dataset_dir: str | Path, labels_by_time: dict[float, np.ndarray]) -> Manifest:
+    """Store the twin's truth label of each frame beside it (``truth_labels``), found by the
+    frame's capture time (``times_s``); for scoring auto-labels only, never trained on."""
+    d = Path(dataset_dir)
+    m = read_manifest(d)
+    shards = []
+    for shard in m.shards:
+        arrays = load_shard(d, shard)
+        times = [float(t) for t in arrays["times_s"]]
+        missing = [t for t in times if t not in labels_by_time]
+        if missing:
+            raise ValueError(f"{d / shard.file}: no truth label for the frames at {missing[:3]} s")
+        shape = arrays["images"].shape
+        arrays["truth_labels"] = np.stack([labels_by_time[t] for t in times]).astype(np.uint8) if times else np.zeros(shape, np.uint8)
+        shards.append(_shard_record(d, shard.file, arrays, shard.seed, shard.profile, shard.placement, shard.labels))
+    return _write_manifest(d, m.model_copy(update={"shards": shards}))
 
 
 def load_shard(dataset_dir: str | Path, shard: Shard) -> dict[str, np.ndarray]:
