@@ -21,7 +21,7 @@ sweep's centre reuse its offset. The sweeps are visited in the order of
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import BaseModel, Field
@@ -117,26 +117,9 @@ class SliceMatch(State):
         for i in visit_order(probe_position(rig)[:2], sweep_at, p.motion.max_slide_mm):
             g = targets[i]
             g_hat = apply(T, g)
-            xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
-            if p.mode == "single" and not any(abs(x - g_hat[0]) < 1e-6 for x in xs):
-                xs.append(g_hat[0])  # Algorithm line 4: g' itself is always scored
-            xs.sort()
-            key = tuple(round(x, 1) for x in xs)
-            if p.mode == "sweep" and len(xs) > 1 and key not in sweeps:
-                # the offset a sweep measures is the registration's local error along x, which
-                # varies slowly: a sweep centred within share_mm of this target's stands for it
-                near = [k for k in sweeps if abs(0.5 * (k[0] + k[-1]) - g_hat[0]) <= p.share_mm]
-                if near:
-                    key = min(near, key=lambda k: abs(0.5 * (k[0] + k[-1]) - g_hat[0]))
-                    xs = list(key)
+            xs, key = self._waypoints(p, g_hat, list(sweeps))
             if key not in sweeps:
-                frames, masks = [], []
-                for x in xs:
-                    moves.to(x, p_branch[1])
-                    frames.append(settled_frame(rig, p.motion))
-                    masks.append(segment_frame(segmenter, frames[-1]))
-                    rec.us_frame(frames[-1], masks[-1])
-                sweeps[key] = (frames, masks)
+                sweeps[key] = self._shoot(ctx, moves, segmenter, xs, p_branch[1])
             frames, masks = sweeps[key]
             if p.mode == "sweep" and len(xs) > 1:
                 if key not in matches:
@@ -161,6 +144,37 @@ class SliceMatch(State):
         ctx.set("target_estimates", estimates)
         rec.estimates(np.array([e.r_mm for e in estimates]))
         return "done"
+
+    @staticmethod
+    def _waypoints(p: SliceMatchParams, g_hat: np.ndarray, swept: list[tuple[float, ...]]) -> tuple[list[float], tuple[float, ...]]:
+        """Algorithm lines 2-4: the x of each waypoint around g'_x, and the key of their sweep
+        (an earlier sweep near enough stands for it)."""
+        xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
+        if p.mode == "single" and not any(abs(x - g_hat[0]) < 1e-6 for x in xs):
+            xs.append(g_hat[0])  # Algorithm line 4: g' itself is always scored
+        xs.sort()
+        key = tuple(round(x, 1) for x in xs)
+        if p.mode == "sweep" and len(xs) > 1 and key not in swept:
+            # the offset a sweep measures is the registration's local error along x, which
+            # varies slowly: a sweep centred within share_mm of this target's stands for it
+            near = [k for k in swept if abs(0.5 * (k[0] + k[-1]) - g_hat[0]) <= p.share_mm]
+            if near:
+                key = min(near, key=lambda k: abs(0.5 * (k[0] + k[-1]) - g_hat[0]))
+                xs = list(key)
+        return xs, key
+
+    def _shoot(self, ctx: Context, moves: BodyMoves, segmenter: Any, xs: list[float], y_mm: float) -> tuple[list, list]:
+        """Stop and shoot at each waypoint: the frames and their full-vessel masks."""
+        p: SliceMatchParams = self.params  # type: ignore[assignment]
+        rig = rig_of(ctx)
+        rec = liver_recording(ctx)
+        frames, masks = [], []
+        for x in xs:
+            moves.to(x, y_mm)
+            frames.append(settled_frame(rig, p.motion))
+            masks.append(segment_frame(segmenter, frames[-1]))
+            rec.us_frame(frames[-1], masks[-1])
+        return frames, masks
 
     @staticmethod
     def _single(p: SliceMatchParams, label, T, g, g_hat, p_branch, frames, masks) -> list[float]:  # noqa: ANN001

@@ -15,6 +15,7 @@ summary section, with the HV overlap of H_US under the surface mapping for compa
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import SimpleITK as sitk
@@ -158,6 +159,35 @@ class SurfaceRegister(State):
             ctx.log(f"only {len(cloud)} body points in the camera view", level="WARN")
             return "poor_fit"
         skin = skin_points_ct(ctx.get("ct"), p.skin_hu, p.ct_step_mm)
+        fit = self._fit(ctx, cloud, skin)
+        T_base_from_ct = invert(fit.T_ct_from_base)
+        h_us = ctx.get("h_us")
+        hv_ct = hv_volume_from_labels(ctx.get("hv_label"))
+        result = SurfaceRegistration(
+            T_base_from_ct=T_base_from_ct.tolist(),
+            rms_mm=fit.rms_mm,
+            quality=fit.quality,
+            camera_points=fit.camera_points,
+            skin_points=len(skin),
+            start_yaw_deg=fit.start_yaw_deg,
+            iterations=p.iterations,
+            wall_time_s=time.perf_counter() - t0,
+            before=hv_overlap(h_us, hv_ct, invert(fit.T_ct_from_base_start)),
+            after=hv_overlap(h_us, hv_ct, T_base_from_ct),
+        )
+        ctx.set("registration", result)
+        ctx.log(f"surface registration: RMS {fit.rms_mm:.2f} mm, quality {fit.quality:.2f}, HV Dice {result.before.dice:.2f} -> {result.after.dice:.2f}")
+        ctx.report("registration", registration_report(ctx, result, "surface", rms_mm=result.rms_mm))
+        if fit.quality < p.min_quality:
+            return "poor_fit"
+        ctx.set("T_base_from_ct", T_base_from_ct)
+        ctx.set("ct_skin", ct_skin_surface(ctx.get("ct"), T_base_from_ct, SkinParams(hu=p.skin_hu, step_mm=p.ct_step_mm), p.surface_cell_mm))
+        return "done"
+
+    def _fit(self, ctx: Context, cloud: np.ndarray, skin: np.ndarray) -> "_Fit":
+        """ICP of the body points to the CT skin: a few steps from each yaw start, then the best
+        one to convergence; the quality is the fraction of points within the fit tolerance."""
+        p: SurfaceRegisterParams = self.params  # type: ignore[assignment]
         tree = cKDTree(skin)
         skin_n = normals(skin, tree)
         rng = np.random.default_rng(0)
@@ -166,7 +196,7 @@ class SurfaceRegister(State):
         R_prior_ct_from_base = np.asarray(p.R_base_from_ct, dtype=float).T
         best: tuple[float, np.ndarray, float] | None = None
         T_first = None
-        for yaw in p.yaw_starts_deg:  # a few steps from each start, then the best one to convergence
+        for yaw in p.yaw_starts_deg:
             R = R_prior_ct_from_base @ rot_z(np.radians(yaw))
             t = skin.mean(axis=0) - R @ cloud.mean(axis=0)
             T0 = make_T(R, t)
@@ -178,35 +208,22 @@ class SurfaceRegister(State):
                 best = (rms, T, yaw)
         assert best is not None and T_first is not None
         T_ct_from_base, rms = icp_point_to_plane(cloud, skin, skin_n, tree, best[1], p.iterations, p.trim)
-        yaw0 = best[2]
         d, _ = tree.query(apply(T_ct_from_base, cloud))
-        quality = float(np.mean(d <= p.fit_tolerance_mm))
-        T_base_from_ct = invert(T_ct_from_base)
-        h_us = ctx.get("h_us")
-        hv_ct = hv_volume_from_labels(ctx.get("hv_label"))
-        result = SurfaceRegistration(
-            T_base_from_ct=T_base_from_ct.tolist(),
-            rms_mm=rms,
-            quality=quality,
-            camera_points=len(cloud),
-            skin_points=len(skin),
-            start_yaw_deg=yaw0,
-            iterations=p.iterations,
-            wall_time_s=time.perf_counter() - t0,
-            before=hv_overlap(h_us, hv_ct, invert(T_first)),
-            after=hv_overlap(h_us, hv_ct, T_base_from_ct),
-        )
-        ctx.set("registration", result)
-        ctx.log(f"surface registration: RMS {rms:.2f} mm, quality {quality:.2f}, HV Dice {result.before.dice:.2f} -> {result.after.dice:.2f}")
-        ctx.report("registration", registration_report(ctx, result, "surface", rms_mm=result.rms_mm))
-        if quality < p.min_quality:
-            return "poor_fit"
-        ctx.set("T_base_from_ct", T_base_from_ct)
-        ctx.set("ct_skin", ct_skin_surface(ctx.get("ct"), T_base_from_ct, SkinParams(hu=p.skin_hu, step_mm=p.ct_step_mm), p.surface_cell_mm))
-        return "done"
+        return _Fit(T_ct_from_base, T_first, rms, float(np.mean(d <= p.fit_tolerance_mm)), best[2], len(cloud))
 
     @staticmethod
     def _cloud(frame, p: SurfaceRegisterParams) -> np.ndarray:  # noqa: ANN001 - an RgbdFrame
         """Base-frame points of the body pixels with valid depth."""
         return body_points_mm(frame, body_mask(frame.rgb, p.hsv_low, p.hsv_high))
 
+
+@dataclass(frozen=True)
+class _Fit:
+    """One ICP fit: the mapping, the start it came from (T_first: the centroids and the prior), how well it fits."""
+
+    T_ct_from_base: np.ndarray
+    T_ct_from_base_start: np.ndarray
+    rms_mm: float
+    quality: float
+    start_yaw_deg: float
+    camera_points: int
