@@ -112,18 +112,24 @@ def witness(monkeypatch: pytest.MonkeyPatch) -> list[tuple[Any, ...]]:
     return Witness.log
 
 
+def observed_mission(tmp_path: Path, names: list[str]) -> Path:
+    """States ``names``, each taking three frames, one after the other."""
+    chain = [*names[1:], "Done"]
+    states = "".join(f'  {n}: {{plugin: "{HERE}:TakeFrames", on: {{done: {nxt}}}}}\n' for n, nxt in zip(names, chain))
+    body = f"""\
+drivers: {{backend: "{HERE}:ProbeBackend"}}
+initial: {names[0]}
+safe_state: Safe
+states:
+{states}  Safe: {{plugin: wait, params: {{seconds: 0}}, on: {{done: Failed, failed: Failed}}}}
+  Done: {{terminal: success}}
+  Failed: {{terminal: failure}}
+"""
+    return write_mission(tmp_path, body, header="mission: {name: observed, version: 1}\n")
+
+
 def test_an_observer_sees_entries_frames_reports_and_exits(tmp_path: Path, witness: list[tuple[Any, ...]]) -> None:
-    path = write_mission(tmp_path, f"""\
-        drivers: {{backend: "{HERE}:ProbeBackend"}}
-        initial: First
-        safe_state: Safe
-        states:
-          First: {{plugin: "{HERE}:TakeFrames", on: {{done: Second}}}}
-          Second: {{plugin: "{HERE}:TakeFrames", on: {{done: Done}}}}
-          Safe: {{plugin: wait, params: {{seconds: 0}}, on: {{done: Failed, failed: Failed}}}}
-          Done: {{terminal: success}}
-          Failed: {{terminal: failure}}
-        """, header="mission: {name: observed, version: 1}\n")
+    path = observed_mission(tmp_path, ["First", "Second"])
     result, summary, _ = run_in_process(path, tmp_path / "run")
     assert result.outcome == "success", result.reason
     assert witness == [
@@ -146,16 +152,7 @@ def test_an_observer_sees_entries_frames_reports_and_exits(tmp_path: Path, witne
 
 def test_without_an_observer_that_applies_the_probe_is_not_tapped(tmp_path: Path, witness: list[tuple[Any, ...]], monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(Witness, "attach", classmethod(lambda cls, resources: None))
-    path = write_mission(tmp_path, f"""\
-        drivers: {{backend: "{HERE}:ProbeBackend"}}
-        initial: First
-        safe_state: Safe
-        states:
-          First: {{plugin: "{HERE}:TakeFrames", on: {{done: Done}}}}
-          Safe: {{plugin: wait, params: {{seconds: 0}}, on: {{done: Failed, failed: Failed}}}}
-          Done: {{terminal: success}}
-          Failed: {{terminal: failure}}
-        """, header="mission: {name: observed, version: 1}\n")
+    path = observed_mission(tmp_path, ["First"])
     result, summary, _ = run_in_process(path, tmp_path / "run")
     assert result.outcome == "success" and witness == []
     assert summary["shots"] == {"frames": 3, "mean_intensity": 2.0}
