@@ -1,7 +1,8 @@
 """The twin's ground truth: where the phantom lies, where the tools really are, what is where.
 
-Only the simulator and the evaluation read a :class:`SimWorld`; the pipeline never does
-(it reaches the states as ``rig.truth`` for the summary's error fields only).
+Only the simulator and the evaluation read a :class:`SimWorld`; the pipeline never does (with
+the probe's true pose it is the rig's ``truth``, :mod:`liverfsm.drivers.sim.truth`, which only
+the run's observers read).
 """
 
 from __future__ import annotations

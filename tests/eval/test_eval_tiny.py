@@ -93,5 +93,5 @@ def test_eps_derivation_matches_a_real_sweep(tiny: tuple[EvalConfig, Path]) -> N
         )
     assert result.outcome == "success"
     derived = [found_at(t["plane_distance_mm"], t["inside"], 3.0) for t in doc["targets"]["default"]["targets"]]
-    real = [bool(t["found"]) for t in summary["targets"]]
+    real = [bool(t["found"]) for t in summary.targets]
     assert real == derived
