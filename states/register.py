@@ -83,7 +83,7 @@ class RegistrationReport(BaseModel):
     """summary.json's ``registration``: the paper's before/after overlap of one registration.
 
     Written by Register and SurfaceRegister; on the twin the run's observer extends it with the
-    errors against the truth (:class:`liverfsm.drivers.sim.truth_observer.ScoredRegistration`).
+    errors against the truth (:class:`liverfsm.drivers.sim.scores.ScoredRegistration`).
     """
 
     method: str = Field(description="the registration's method (its metric, or 'surface')")

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from liverfsm.drivers.sim.truth_observer import FOUND_WITHIN_MM
+from liverfsm.drivers.sim.scores import FOUND_WITHIN_MM
 EPS_CURVE_MM: tuple[float, ...] = tuple(float(e) for e in np.arange(0.0, 10.01, 0.5))
 HEADLINE_EPS_MM: tuple[float, ...] = (1.0, 3.0, 5.0, 9.0)
 

@@ -36,7 +36,7 @@ from liverfsm.engine import CHECKPOINT_DIR, Engine, RunResult
 from liverfsm.eval.methods import METHODS, REGISTRATIONS, registrations_for
 from liverfsm.eval.segmentation import SegmentationScores, score_segmentation
 from liverfsm.eval.success import EPS_CURVE_MM, success_curve
-from liverfsm.drivers.sim.truth_observer import ScoredRegistration, ScoredTarget, plane_distance_mm
+from liverfsm.drivers.sim.scores import ScoredRegistration, ScoredTarget, plane_distance_mm
 from liverfsm.mission import load_mission
 from liverfsm.record import Summary
 from liverfsm.states.transfer_log import TransferSection

@@ -17,7 +17,8 @@ from liverfsm.cancel import CancelScope
 from liverfsm.clock import VirtualClock
 from liverfsm.context import Context
 from liverfsm.drivers.base import Calibration, Rig, UsFrame
-from liverfsm.drivers.sim.truth_observer import FOUND_WITHIN_MM, ScoredRetract, ScoredTarget, TruthObserver
+from liverfsm.drivers.sim.scores import FOUND_WITHIN_MM, ScoredRetract, ScoredTarget
+from liverfsm.drivers.sim.truth_observer import TruthObserver
 from liverfsm.geometry import make_T
 from liverfsm.observe import Observers, StateVisit
 from liverfsm.states.image import Image, TargetResult

@@ -18,7 +18,7 @@ from liverfsm.drivers.calibration import CalibrationError, load_calibration, sav
 from liverfsm.drivers.video_probe import VideoProbe, VideoProbeSettings
 from liverfsm.fan import FanGeometry, frame_mask
 from liverfsm.geometry import probe_down_pose
-from liverfsm.drivers.sim.truth_observer import plane_distance_mm
+from liverfsm.drivers.sim.scores import plane_distance_mm
 from liverfsm.vision.register import _fov_points, _shrunk_fov_ji
 from liverfsm.vision.segment import segment_frame
 from liverfsm.vision.slice import ct_plane_mask
