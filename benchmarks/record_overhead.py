@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def run_once(mission_path: Path, out: Path, record: bool, seed: int, profile: str | None = None, overrides: list[str] | None = None) -> tuple[float, float, str, int]:
     """Wall and CPU seconds (all threads of this process, rerun's writer included), outcome and .rrd bytes of one run."""
     mission = load_mission(mission_path, list(overrides or []))
-    options = RunOptions(seed=seed, profile=profile, run_dir=out)
+    options = RunOptions(backend={"seed": seed, "profile": profile}, run_dir=out)
     t0, c0 = time.perf_counter(), time.process_time()
     result = Engine(mission, out, options=options, operator=AutoApprove(), record=record).run()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
