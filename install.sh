@@ -46,7 +46,7 @@ echo "install: installing into $VENV (torch CPU build, then liverfsm)"
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip setuptools 2>&1 | grep -v "^WARNING: Location" || true
 # torch 2.13.0 is the CPU build this machine provides; a looser pin pulls a multi-GB CUDA build.
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check "torch==2.13.0" 2>&1 | grep -v "^WARNING: Location" || true
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".[test,cluster,xsim]" 2>&1 | grep -v "^WARNING: Location" || true
+"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".[test,cluster,xsim,peer]" 2>&1 | grep -v "^WARNING: Location" || true
 "$VENV/bin/python" -c "import liverfsm, torch, pyrealsense2, rtde_control, SimpleITK, rerun, cv2, transitions, ray, pymust"
 "$VENV/bin/rerun" analytics disable >/dev/null 2>&1 || true
 echo "$want" > "$STAMP"

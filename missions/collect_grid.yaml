@@ -50,7 +50,7 @@ states:
   HVSearchWide:
     plugin: hv_search
     timeout_s: 400
-    params: {extent_lr_mm: 0, is_lines_lr_mm: [-35, 35]}
+    params: {extent_lr_mm: 0, is_lines_lr_mm: [-35, 35], start: contact}
     on: {found: Centralize, not_found: LiftUnlabelled}
 
   Centralize:

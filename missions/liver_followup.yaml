@@ -32,6 +32,8 @@ states:
     retry: {max: 1, on: [no_contact], backoff_s: 1}
     on: {done: HVSearch, no_body: SafeRetract, no_contact: SafeRetract}
 
+  # first around the confluence the CT predicts (body surface fitted to the CT skin), then the
+  # authors' waypoints around the contact point
   HVSearch:
     plugin: hv_search
     timeout_s: 300
@@ -39,10 +41,11 @@ states:
 
   # the authors' one inferior-superior line misses a confluence more than ~40 mm to the side of
   # the contact point (eval seed 9: 40 mm); two more lines 35 mm either side reach 75 mm
+  # (the CT's prediction was already tried)
   HVSearchWide:
     plugin: hv_search
     timeout_s: 400
-    params: {extent_lr_mm: 0, is_lines_lr_mm: [-35, 35]}
+    params: {extent_lr_mm: 0, is_lines_lr_mm: [-35, 35], start: contact}
     on: {found: Centralize, not_found: SafeRetract}
 
   Centralize:

@@ -15,10 +15,12 @@ summary section, with the HV overlap of H_US under the surface mapping for compa
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 import SimpleITK as sitk
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.spatial import cKDTree
 
 from liverfsm.context import Context
@@ -34,12 +36,11 @@ from liverfsm.vision.register import resample_crop
 from liverfsm.vision.volume import hv_volume_from_labels
 
 
-class SurfaceRegisterParams(StateParams):
-    camera_position_mm: tuple[float, float, float] = Field((430.0, 0.0, 500.0), description="probe-tip position for the camera view, base frame")
-    speed_mm_s: float = Field(30.0, gt=0, le=MAX_FREE_SPEED_MM_S, description="free-space speed to and from the camera pose")
-    accel_mm_s2: float = Field(100.0, gt=0, le=1500)
-    hsv_low: HSV = Field((0, 80, 30), description="lowest body colour, OpenCV HSV (hue 0-179)")
-    hsv_high: HSV = Field((25, 255, 255), description="highest body colour, OpenCV HSV (hue 0-179)")
+class SurfaceFitParams(BaseModel):
+    """How body-surface points are fitted to the CT's skin (SurfaceRegister, and HVSearch's CT-informed start)."""
+
+    model_config = ConfigDict(extra="forbid")
+
     skin_hu: float = Field(-400.0, ge=-1000, le=500, description="CT voxels above this HU are body")
     max_points: int = Field(2500, ge=100, le=100000, description="camera points used by the ICP")
     ct_step_mm: float = Field(1.6, gt=0, le=10, description="spacing of the CT skin points")
@@ -52,6 +53,14 @@ class SurfaceRegisterParams(StateParams):
     R_base_from_ct: tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]] = Field(
         SUPINE_FEET_PLUS_X, description="nominal CT orientation on the table (rows of the 3x3 rotation)"
     )
+
+
+class SurfaceRegisterParams(SurfaceFitParams, StateParams):
+    camera_position_mm: tuple[float, float, float] = Field((430.0, 0.0, 500.0), description="probe-tip position for the camera view, base frame")
+    speed_mm_s: float = Field(30.0, gt=0, le=MAX_FREE_SPEED_MM_S, description="free-space speed to and from the camera pose")
+    accel_mm_s2: float = Field(100.0, gt=0, le=1500)
+    hsv_low: HSV = Field((0, 80, 30), description="lowest body colour, OpenCV HSV (hue 0-179)")
+    hsv_high: HSV = Field((25, 255, 255), description="highest body colour, OpenCV HSV (hue 0-179)")
     surface_cell_mm: float = Field(DEFAULT_CELL_MM, gt=0.5, le=50, description="cell of the CT skin map for the moves after it")
     motion: MotionParams = Field(default_factory=MotionParams, description="off the body over its crown, and back to where it was")
 
@@ -118,6 +127,45 @@ def icp_point_to_plane(
     return T, rms
 
 
+@dataclass(frozen=True)
+class SurfaceFit:
+    """A rigid fit of body-surface points (base frame) to the CT's anterior skin."""
+
+    T_ct_from_base: np.ndarray
+    T_start: np.ndarray = field(repr=False)  # the yaw-0 start (centroids + prior), for the "before" overlap
+    rms_mm: float
+    quality: float  # fraction of the points within fit_tolerance_mm of the skin
+    start_yaw_deg: float
+    camera_points: int
+    skin_points: int
+
+
+def fit_surface(cloud: np.ndarray, ct: sitk.Image, p: "SurfaceFitParams", check: Callable[[], None] = lambda: None) -> SurfaceFit:
+    """Trimmed point-to-plane ICP of ``cloud`` to the CT skin: a few steps from every yaw start, then the best to convergence."""
+    skin = skin_points_ct(ct, p.skin_hu, p.ct_step_mm)
+    tree = cKDTree(skin)
+    skin_n = normals(skin, tree)
+    if len(cloud) > p.max_points:
+        cloud = cloud[np.random.default_rng(0).choice(len(cloud), p.max_points, replace=False)]
+    R_prior_ct_from_base = np.asarray(p.R_base_from_ct, dtype=float).T
+    best: tuple[float, np.ndarray, float] | None = None
+    T_first = None
+    for yaw in p.yaw_starts_deg:
+        R = R_prior_ct_from_base @ rot_z(np.radians(yaw))
+        T0 = make_T(R, skin.mean(axis=0) - R @ cloud.mean(axis=0))
+        if yaw == 0.0 or T_first is None:
+            T_first = T0
+        check()
+        T, rms = icp_point_to_plane(cloud, skin, skin_n, tree, T0, p.coarse_iterations, p.trim)
+        if best is None or rms < best[0]:
+            best = (rms, T, yaw)
+    assert best is not None and T_first is not None
+    T_ct_from_base, rms = icp_point_to_plane(cloud, skin, skin_n, tree, best[1], p.iterations, p.trim)
+    d, _ = tree.query(apply(T_ct_from_base, cloud))
+    return SurfaceFit(T_ct_from_base, T_first, rms, float(np.mean(d <= p.fit_tolerance_mm)), best[2], len(cloud), len(skin))
+
+
+
 def hv_overlap(h_us: sitk.Image, hv_ct: sitk.Image, T_base_from_ct: np.ndarray) -> OverlapMetrics:
     """H_US mapped into the CT (150^3 at 1 mm around the CT HV centroid) against the CT HV."""
     ct_c = resample_crop(sitk.Cast(hv_ct > 0, sitk.sitkUInt8), centroid_mm(hv_ct), 1.0, 150)
@@ -157,49 +205,26 @@ class SurfaceRegister(State):
         if len(cloud) < 100:
             ctx.log(f"only {len(cloud)} body points in the camera view", level="WARN")
             return "poor_fit"
-        skin = skin_points_ct(ctx.get("ct"), p.skin_hu, p.ct_step_mm)
-        tree = cKDTree(skin)
-        skin_n = normals(skin, tree)
-        rng = np.random.default_rng(0)
-        if len(cloud) > p.max_points:
-            cloud = cloud[rng.choice(len(cloud), p.max_points, replace=False)]
-        R_prior_ct_from_base = np.asarray(p.R_base_from_ct, dtype=float).T
-        best: tuple[float, np.ndarray, float] | None = None
-        T_first = None
-        for yaw in p.yaw_starts_deg:  # a few steps from each start, then the best one to convergence
-            R = R_prior_ct_from_base @ rot_z(np.radians(yaw))
-            t = skin.mean(axis=0) - R @ cloud.mean(axis=0)
-            T0 = make_T(R, t)
-            if yaw == 0.0 or T_first is None:
-                T_first = T0
-            ctx.check()
-            T, rms = icp_point_to_plane(cloud, skin, skin_n, tree, T0, p.coarse_iterations, p.trim)
-            if best is None or rms < best[0]:
-                best = (rms, T, yaw)
-        assert best is not None and T_first is not None
-        T_ct_from_base, rms = icp_point_to_plane(cloud, skin, skin_n, tree, best[1], p.iterations, p.trim)
-        yaw0 = best[2]
-        d, _ = tree.query(apply(T_ct_from_base, cloud))
-        quality = float(np.mean(d <= p.fit_tolerance_mm))
-        T_base_from_ct = invert(T_ct_from_base)
+        fit = fit_surface(cloud, ctx.get("ct"), p, check=ctx.check)
+        T_base_from_ct = invert(fit.T_ct_from_base)
         h_us = ctx.get("h_us")
         hv_ct = hv_volume_from_labels(ctx.get("hv_label"))
         result = SurfaceRegistration(
             T_base_from_ct=T_base_from_ct.tolist(),
-            rms_mm=rms,
-            quality=quality,
-            camera_points=len(cloud),
-            skin_points=len(skin),
-            start_yaw_deg=yaw0,
+            rms_mm=fit.rms_mm,
+            quality=fit.quality,
+            camera_points=fit.camera_points,
+            skin_points=fit.skin_points,
+            start_yaw_deg=fit.start_yaw_deg,
             iterations=p.iterations,
             wall_time_s=time.perf_counter() - t0,
-            before=hv_overlap(h_us, hv_ct, invert(T_first)),
+            before=hv_overlap(h_us, hv_ct, invert(fit.T_start)),
             after=hv_overlap(h_us, hv_ct, T_base_from_ct),
         )
         ctx.set("registration", result)
-        ctx.log(f"surface registration: RMS {rms:.2f} mm, quality {quality:.2f}, HV Dice {result.before.dice:.2f} -> {result.after.dice:.2f}")
+        ctx.log(f"surface registration: RMS {fit.rms_mm:.2f} mm, quality {fit.quality:.2f}, HV Dice {result.before.dice:.2f} -> {result.after.dice:.2f}")
         report_registration(ctx, result, "surface", rms_mm=result.rms_mm)
-        if quality < p.min_quality:
+        if fit.quality < p.min_quality:
             return "poor_fit"
         ctx.set("T_base_from_ct", T_base_from_ct)
         ctx.set("ct_skin", ct_skin_surface(ctx.get("ct"), T_base_from_ct, SkinParams(hu=p.skin_hu, step_mm=p.ct_step_mm), p.surface_cell_mm))

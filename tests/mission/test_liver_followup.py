@@ -93,11 +93,43 @@ def test_search_offsets_authors_line_and_the_wide_lines() -> None:
     assert np.all(np.diff(np.abs(wide[:, 0])) >= 0)  # nearest rows first
 
 
+STOP_AFTER_CENTRALIZE = [
+    "--set", "states.Centralize.on.centred=Hold",
+    "--set", "states.Hold={plugin: wait, params: {seconds: 0}, on: {done: Done, failed: Acquire}}",
+]
+
+
+def _true_confluence_base_mm(seed: int) -> np.ndarray:
+    from liverfsm.cancel import CancelScope
+    from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
+    from liverfsm.geometry import apply
+
+    world = make_sim_rig(SimSettings(seed=seed, profile="bench"), CancelScope(), None).truth
+    return world.ct_to_base(apply(world.phantom.T_ct_from_phantom, np.asarray(world.phantom.confluence_mm))[None])[0]
+
+
+@pytest.mark.slow
+def test_the_ct_informed_search_finds_a_confluence_40_mm_off_the_contact_point(tmp_path: Path) -> None:
+    """Seed 9's confluence lies 40+ mm to the side of the contact point: the body-surface fit to the CT skin
+    predicts it, and HVSearch finds it within the spiral around the prediction (no wide search)."""
+    proc, summary, _ = run(tmp_path / "run", "--seed", "9", "--no-record", *STOP_AFTER_CENTRALIZE)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    outcomes = {s["name"]: s["outcome"] for s in summary["states"]}
+    assert outcomes["HVSearch"] == "found" and "HVSearchWide" not in outcomes and outcomes["Centralize"] == "centred"
+    ctx = json.loads((tmp_path / "run" / "checkpoint" / "context.json").read_text())
+    hit, p0 = ctx["hv_hit"]["data"], np.asarray(ctx["contact"]["data"]["p0_mm"])
+    truth = _true_confluence_base_mm(9)
+    assert np.linalg.norm(p0[:2] - truth[:2]) >= 40.0  # the premise: a 40 mm off-centre contact
+    assert hit["waypoints_tried"] <= 9  # inside the spiral around the prediction
+    assert np.linalg.norm(np.asarray(hit["predicted_mm"]) - truth[:2]) < 12.0
+    assert np.linalg.norm(np.asarray(hit["position_mm"][:2]) - truth[:2]) < 20.0
+
+
 @pytest.mark.slow
 def test_a_confluence_off_the_authors_line_is_found_by_the_wide_search(tmp_path: Path) -> None:
-    """Seed 9's confluence lies 40 mm to the side of the contact point: HVSearch misses, HVSearchWide finds it."""
-    stop = ["--set", "states.Centralize.on.centred=Hold", "--set", "states.Hold={plugin: wait, params: {seconds: 0}, on: {done: Done, failed: Acquire}}"]
-    proc, summary, _ = run(tmp_path / "run", "--seed", "9", "--no-record", *stop)
+    """The authors' search alone (start: contact): seed 9's HVSearch misses, HVSearchWide finds it."""
+    only_authors = ["--set", "states.HVSearch.params.start=contact"]
+    proc, summary, _ = run(tmp_path / "run", "--seed", "9", "--no-record", *STOP_AFTER_CENTRALIZE, *only_authors)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     outcomes = {s["name"]: s["outcome"] for s in summary["states"]}
     assert outcomes["HVSearch"] == "not_found" and outcomes["HVSearchWide"] == "found" and outcomes["Centralize"] == "centred"

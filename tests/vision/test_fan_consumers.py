@@ -19,7 +19,7 @@ from liverfsm.drivers.video_probe import VideoProbe, VideoProbeSettings
 from liverfsm.fan import FanGeometry, frame_mask
 from liverfsm.geometry import probe_down_pose
 from liverfsm.states.image import plane_distance_mm
-from liverfsm.vision.register import _fov_points, _shrunk_fov_ji
+from liverfsm.vision.register_chamfer import _fov_points, _shrunk_fov_ji
 from liverfsm.vision.segment import segment_frame
 from liverfsm.vision.slice import ct_plane_mask
 from liverfsm.vision.volume import fan_of, fov_mask_ji, stack_masks
