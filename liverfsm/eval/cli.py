@@ -53,7 +53,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
             "Writes results.json, report.md and PNG plots to --out; finished trials are cached there."
         ),
     )
-    p.add_argument("--experiments", type=_csv, default=list(EXPERIMENTS), help="comma list of segmentation,registration,targets")
+    p.add_argument(
+        "--experiments", type=_csv, default=list(EXPERIMENTS),
+        help="comma list of segmentation,registration,targets (the default) and robustness (registration from poor starts)",
+    )
     p.add_argument("--trials", type=int, default=10, help="trials (seeds) of the segmentation and registration experiments (paper: 10)")
     p.add_argument("--target-trials", type=int, default=5, help="trials of the target-imaging experiment (paper: 5)")
     p.add_argument("--targets", type=int, default=100, help="targets per trial, spread over the 10 x 10 grid (paper: 100)")

@@ -50,9 +50,9 @@ class ExecutorOptions(BaseModel):
 
 
 def check_experiments(value: list[str]) -> list[str]:
-    bad = sorted(set(value) - {"segmentation", "registration", "targets"})
+    bad = sorted(set(value) - {"segmentation", "registration", "targets", "robustness"})
     if bad or not value:
-        raise ValueError(f"unknown experiment(s) {', '.join(bad) or '(none given)'}: expected segmentation, registration, targets")
+        raise ValueError(f"unknown experiment(s) {', '.join(bad) or '(none given)'}: expected segmentation, registration, targets, robustness")
     return value
 
 
@@ -108,7 +108,7 @@ class EvalConfig(ExecutorOptions):
                 methods=self.method_names(),
                 overrides=self.overrides,
             )
-            for t in range(self.trials if ({"segmentation", "registration"} & set(self.experiments)) else n_target)
+            for t in range(self.trials if ({"segmentation", "registration", "robustness"} & set(self.experiments)) else n_target)
         ]
         return sorted(specs, key=lambda s: (not s.targets, s.seed))
 
@@ -286,6 +286,12 @@ def run_evaluation(config: EvalConfig) -> EvalResults:
     if config.doc is not None:
         write_report(results, config.doc, [], command=config.command)
     (config.out / "results.json").write_text(results.model_dump_json(indent=1))
+    if "robustness" in config.experiments:
+        from liverfsm.eval.robustness import robustness_markdown, run_robustness
+
+        section = robustness_markdown(run_robustness(config.out, results.seeds, config.profile))
+        for path in [config.out / "report.md", *([config.doc] if config.doc is not None else [])]:
+            path.write_text(path.read_text() + "\n" + section)
     return results
 
 

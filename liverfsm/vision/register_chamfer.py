@@ -162,14 +162,19 @@ class _Chamfer:
         self.fov_image = us_small
         self.fov_ji = _shrunk_fov_ji(h_us, us_small)  # None: the whole box is field of view
 
-    def focus(self, starts_T_ct_from_base: list[np.ndarray], margin_mm: float) -> None:
+    def focus(self, starts_T_ct_from_base: list[np.ndarray], margin_mm: float | None) -> None:
         """Build the CT distance map only where the US vessels land from these starts, plus a margin.
 
         The refinement moves the vessels a few millimetres from its start, so the map over the
         whole CT (tens of millions of voxels at 1 mm) is mostly never read; a point that leaves
-        the focused box counts as capped.
+        the focused box counts as capped. ``margin_mm`` None: the map over the whole CT.
         """
         box = self.ct_box
+        sp = self.spacing_mm
+        if margin_mm is None:
+            self.ct_grid = box
+            self.ct_dist = _distance_map(_rasterise(box, self.ct_pts_all), (sp, sp, sp))
+            return
         box_hi = box.origin + (np.asarray(box.shape[::-1]) - 1) * box.spacing
         landed = np.vstack([apply(T, self.us_pts_all) for T in starts_T_ct_from_base])
         lo = np.maximum(landed.min(axis=0) - margin_mm, box.origin)
@@ -178,7 +183,6 @@ class _Chamfer:
         lo = box.origin + np.floor((lo - box.origin) / box.spacing) * box.spacing  # on the whole box's lattice
         n = np.ceil((hi - lo) / box.spacing).astype(int) + 1
         self.ct_grid = _Grid(origin=lo, spacing=box.spacing, shape=(int(n[2]), int(n[1]), int(n[0])))
-        sp = self.spacing_mm
         self.ct_dist = _distance_map(_rasterise(self.ct_grid, self.ct_pts_all), (sp, sp, sp))
 
     def _sample(self, vol: np.ndarray, idx_kji: np.ndarray) -> np.ndarray:

@@ -39,7 +39,9 @@ class RegistrationSettings(BaseModel):
     max_points: int = Field(2000, description="vessel points used by the chamfer refinement")
     refine_starts: int = Field(2, ge=1, description="best coarse starts that get the chamfer refinement")
     optimizer: Literal["powell", "gauss_newton"] = Field("powell", description="chamfer refinement: derivative-free Powell or Gauss-Newton on the distance maps' gradients")
-    focus_margin_mm: float = Field(25.0, gt=0, description="the CT distance map covers the US vessels at the refined starts, plus this")
+    focus_margin_mm: float | None = Field(
+        25.0, gt=0, description="the CT distance map covers the US vessels at the refined starts, plus this (None: the whole CT)"
+    )
     max_evaluations: int = Field(400, description="cost evaluations per refinement stage")
     symmetric: bool = Field(True, description="add the reverse term: CT vessel inside the FOV must be seen in US")
     robust_mm: float = Field(4.0, description="chamfer distances are capped here (outliers, partial view)")
