@@ -22,7 +22,7 @@ import numpy as np
 import SimpleITK as sitk
 from pydantic import BaseModel, ConfigDict, Field
 
-from liverfsm.geometry import T_from_sitk_transform, apply, image_T_physical_from_index, invert, make_T
+from liverfsm.geometry import T_from_sitk_transform, apply, image_T_physical_from_index, invert
 
 
 class ElastixSettings(BaseModel):
@@ -39,7 +39,6 @@ class ElastixSettings(BaseModel):
 
 class ElastixResult(BaseModel):
     T_ct_from_base: list[list[float]]
-    metric_value: float
     wall_time_s: float
 
     def T_base_from_ct(self) -> np.ndarray:
@@ -114,7 +113,6 @@ def elastix_register(
     pm["ErodeMask"] = ["false"]
     pm["DefaultPixelValue"] = [str(s.cap_mm)]
     pm["WriteResultImage"] = ["false"]
-    pm["ResultImageFormat"] = ["nii"]
     po.AddParameterMap(pm)
     method = itk.ElastixRegistrationMethod.New(fixed, moving)
     method.SetParameterObject(po)
@@ -131,13 +129,5 @@ def elastix_register(
     euler.SetTranslation(params[3:6])
     T_turned_from_base = T_from_sitk_transform(euler)  # fixed (base) point -> moving (turned) point
     T = np.asarray(T_ct_from_base_start, dtype=float) @ T_turned_from_base
-    metric = float("nan")
-    return ElastixResult(T_ct_from_base=T.tolist(), metric_value=metric, wall_time_s=time.perf_counter() - t0)
+    return ElastixResult(T_ct_from_base=T.tolist(), wall_time_s=time.perf_counter() - t0)
 
-
-def centroid_start(h_us: sitk.Image, h_ct: sitk.Image, R_base_from_ct_prior: np.ndarray) -> np.ndarray:
-    """The peer's start without any search: the orientation prior, centroids aligned (the paper's start)."""
-    from liverfsm.geometry import centroid_mm
-
-    R = np.asarray(R_base_from_ct_prior, dtype=float)[:3, :3].T
-    return make_T(R, centroid_mm(h_ct) - R @ centroid_mm(h_us))
