@@ -21,7 +21,7 @@ from liverfsm.geometry import invert
 
 
 class CameraRenderParams(BaseModel):
-    """Intrinsics, appearance and depth noise; ``camera_params_for`` sets them per profile."""
+    """Intrinsics, appearance and depth noise; the profile table (drivers/sim/profiles.py) sets them per profile."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -51,23 +51,6 @@ class CameraRenderParams(BaseModel):
 
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics(self.width, self.height, self.fx, self.fy, self.cx, self.cy)
-
-
-def camera_params_for(profile: str) -> CameraRenderParams:
-    """``ideal`` (noise-free), ``bench`` (D405-like noise and lighting), ``hard``."""
-    if profile == "ideal":
-        return CameraRenderParams(left_band=False)
-    if profile == "bench":
-        return CameraRenderParams(
-            brightness_jitter=0.08, tint_jitter=0.04, flicker=0.03, rgb_noise=3.0, texture=0.06,
-            disparity_noise_px=0.08, dropout=0.005,
-        )
-    if profile == "hard":
-        return CameraRenderParams(
-            brightness_jitter=0.18, tint_jitter=0.08, flicker=0.06, rgb_noise=6.0, texture=0.12,
-            disparity_noise_px=0.15, dropout=0.02, ambient=0.45,
-        )
-    raise ValueError(f"unknown camera profile {profile!r} (ideal, bench, hard)")
 
 
 def deproject(intrinsics: CameraIntrinsics, u: float, v: float, depth_mm: float) -> np.ndarray:
@@ -153,47 +136,7 @@ class CameraRenderer:
         t_hit = t_table.copy()
         body_hit = np.zeros(n_pix, bool)
         if show_body:
-            # march from the top of the body's slab to the table; refine the first crossing
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t_top = np.where(dz < -1e-9, (self._hmax + 1.0 - o[2]) / dz, 0.0)
-            t0 = np.maximum(t_top, 1e-3)
-            t1 = np.where(np.isfinite(t_table), t_table, t0 + 2000.0)
-            cand = np.flatnonzero(t1 > t0)
-            # rays whose slab segment stays off the footprint cannot hit the body
-            a_pts = o + t0[cand, None] * d[cand]
-            b_pts = o + t1[cand, None] * d[cand]
-            lo = np.minimum(a_pts, b_pts)
-            hi = np.maximum(a_pts, b_pts)
-            half_l, half_w = self.phantom.spec.length_mm / 2, self.phantom.spec.width_mm / 2
-            keep = (hi[:, 0] > -half_l) & (lo[:, 0] < half_l) & (hi[:, 1] > -half_w) & (lo[:, 1] < half_w)
-            cand = cand[keep]
-            ta, tb = t0[cand].astype(np.float32), t1[cand].astype(np.float32)
-            ox, oy, oz = (np.float32(v) for v in o)
-            dx, dy, dzc = (d[cand, k].astype(np.float32) for k in range(3))
-            steps = 10
-            span = (tb - ta) / np.float32(steps)
-            found = np.zeros(len(cand), bool)
-            k_hit = np.full(len(cand), steps, np.int32)
-            for k in range(1, steps + 1):
-                t = ta + span * np.float32(k)
-                below = (oz + t * dzc) <= self._height(ox + t * dx, oy + t * dy)
-                new_hit = below & ~found
-                k_hit[new_hit] = k
-                found |= below
-            idx = np.flatnonzero(found)
-            hi_t = ta[idx] + span[idx] * k_hit[idx]
-            lo_t = hi_t - span[idx]
-            dx, dy, dzc = dx[idx], dy[idx], dzc[idx]
-            for _ in range(7):
-                mid = np.float32(0.5) * (lo_t + hi_t)
-                below = (oz + mid * dzc) <= self._height(ox + mid * dx, oy + mid * dy)
-                hi_t = np.where(below, mid, hi_t)
-                lo_t = np.where(below, lo_t, mid)
-            sel = cand[idx]
-            t_body = hi_t
-            closer = t_body < t_hit[sel]
-            t_hit[sel[closer]] = t_body[closer]
-            body_hit[sel[closer]] = True
+            self._hit_body(o, d, t_table, t_hit, body_hit)
         valid = np.isfinite(t_hit)
         pts = o + np.where(valid, t_hit, 0.0)[:, None] * d
         rgb = self._shade(pts, d, body_hit, valid, t_s)
@@ -206,6 +149,53 @@ class CameraRenderer:
             t_s=float(t_s),
             T_base_from_camera=np.asarray(T_base_from_camera, float).copy(),
         )
+
+    def _hit_body(self, o: np.ndarray, d: np.ndarray, t_table: np.ndarray, t_hit: np.ndarray, body_hit: np.ndarray) -> None:
+        """Rays that hit the body before the table: their distances into ``t_hit``, ``body_hit`` set.
+
+        March from the top of the body's slab to the table; refine the first crossing by bisection.
+        """
+        dz = d[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_top = np.where(dz < -1e-9, (self._hmax + 1.0 - o[2]) / dz, 0.0)
+        t0 = np.maximum(t_top, 1e-3)
+        t1 = np.where(np.isfinite(t_table), t_table, t0 + 2000.0)
+        cand = np.flatnonzero(t1 > t0)
+        # rays whose slab segment stays off the footprint cannot hit the body
+        a_pts = o + t0[cand, None] * d[cand]
+        b_pts = o + t1[cand, None] * d[cand]
+        lo = np.minimum(a_pts, b_pts)
+        hi = np.maximum(a_pts, b_pts)
+        half_l, half_w = self.phantom.spec.length_mm / 2, self.phantom.spec.width_mm / 2
+        keep = (hi[:, 0] > -half_l) & (lo[:, 0] < half_l) & (hi[:, 1] > -half_w) & (lo[:, 1] < half_w)
+        cand = cand[keep]
+        ta, tb = t0[cand].astype(np.float32), t1[cand].astype(np.float32)
+        ox, oy, oz = (np.float32(v) for v in o)
+        dx, dy, dzc = (d[cand, k].astype(np.float32) for k in range(3))
+        steps = 10
+        span = (tb - ta) / np.float32(steps)
+        found = np.zeros(len(cand), bool)
+        k_hit = np.full(len(cand), steps, np.int32)
+        for k in range(1, steps + 1):
+            t = ta + span * np.float32(k)
+            below = (oz + t * dzc) <= self._height(ox + t * dx, oy + t * dy)
+            new_hit = below & ~found
+            k_hit[new_hit] = k
+            found |= below
+        idx = np.flatnonzero(found)
+        hi_t = ta[idx] + span[idx] * k_hit[idx]
+        lo_t = hi_t - span[idx]
+        dx, dy, dzc = dx[idx], dy[idx], dzc[idx]
+        for _ in range(7):
+            mid = np.float32(0.5) * (lo_t + hi_t)
+            below = (oz + mid * dzc) <= self._height(ox + mid * dx, oy + mid * dy)
+            hi_t = np.where(below, mid, hi_t)
+            lo_t = np.where(below, lo_t, mid)
+        sel = cand[idx]
+        t_body = hi_t
+        closer = t_body < t_hit[sel]
+        t_hit[sel[closer]] = t_body[closer]
+        body_hit[sel[closer]] = True
 
     def _shade(self, pts: np.ndarray, d: np.ndarray, body: np.ndarray, valid: np.ndarray, t_s: float) -> np.ndarray:
         """Lambert-shaded colour from precomputed per-session maps; cheap per frame."""
