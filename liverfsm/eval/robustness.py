@@ -55,7 +55,7 @@ def load_acquisition(trial_dir: Path, seed: int, profile: str) -> Acquisition:
     from liverfsm.vision.volume import hv_volume_from_labels
 
     h_us = load_values(trial_dir / "prefix" / "checkpoint", allowed={"h_us"})["h_us"]
-    world = make_sim_rig(SimSettings(seed=seed, profile=profile), CancelScope(), None).truth
+    world = make_sim_rig(SimSettings(seed=seed, profile=profile), CancelScope(), None).truth.world
     targets = np.loadtxt(trial_dir / "targets.csv", delimiter=",").reshape(-1, 3)
     true_mm = world.ct_to_base(targets)
     return Acquisition(
