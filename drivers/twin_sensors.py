@@ -22,9 +22,11 @@ from pydantic import BaseModel, ConfigDict, Field
 from liverfsm.cancel import CancelScope
 from liverfsm.clock import Clock
 from liverfsm.drivers.base import Calibration, Robot
-from liverfsm.drivers.sim.backend import SimCamera, SimProbe, SimSettings, make_sim_rig
+from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
+from liverfsm.drivers.sim.sensors import SimCamera, SimProbe
 from liverfsm.drivers.sim.faults import FaultSchedule
-from liverfsm.drivers.sim.profiles import ProfileName
+from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES, ProfileName
+from liverfsm.drivers.sim.truth import TwinTruth
 from liverfsm.drivers.sim.world import SimWorld
 from liverfsm.geometry import invert
 from liverfsm.watchdog import Watchdogs
@@ -36,7 +38,7 @@ class TwinSpec(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     seed: int = Field(0, ge=0, description="the sim backend's trial (phantom, placement, tool error)")
-    profile: ProfileName = Field("bench", description="difficulty profile: ideal | bench | hard")
+    profile: ProfileName = Field(DEFAULT_PROFILE, description="difficulty profile: " + " | ".join(PROFILE_NAMES))
 
     def sim_settings(self) -> SimSettings:
         return SimSettings(seed=self.seed, profile=self.profile)
@@ -91,6 +93,12 @@ class TwinSensors:
     world: SimWorld
     camera: SimCamera | None
     probe: SimProbe | None
+
+    def truth(self) -> TwinTruth:
+        """The twin's truth of this run (its world, and the real arm's pose as the twin sees it)."""
+        if self.probe is None:
+            raise ValueError("the twin's truth needs the twin's probe")
+        return TwinTruth(self.world, self.probe)
 
 
 def twin_spec_of(camera: BaseModel, probe: BaseModel) -> TwinSpec | None:

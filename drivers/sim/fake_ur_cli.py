@@ -14,15 +14,19 @@ from __future__ import annotations
 
 import argparse
 import ipaddress
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, FaultSpec, PlaneSurface
-from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot
+from liverfsm.drivers.sim.fake_ur import CONTROL_PORT, FakeURController, FakeURParams, PlaneSurface
+from liverfsm.drivers.sim.faults import FaultSpec, controller_faults
 from liverfsm.geometry import probe_down_pose
 
-from liverfsm.drivers.sim.profiles import PROFILE_NAMES as PROFILES
-from liverfsm.drivers.sim.profiles import ProfileName
+from liverfsm.drivers.sim.profile_names import PROFILE_NAMES as PROFILES
+from liverfsm.drivers.sim.profile_names import ProfileName
+
+if TYPE_CHECKING:  # the twin's arm is imported when the command runs, not when the CLI starts
+    from liverfsm.drivers.sim.robot import ArmParams
 
 
 def arm_params_for(profile: ProfileName) -> ArmParams:
@@ -45,7 +49,7 @@ def parse_fault(text: str) -> FaultSpec:
             spec["force_n"] = float(parts[2])
         if during:
             spec["during"] = during
-        return FaultSpec.model_validate(spec)
+        return controller_faults([FaultSpec.model_validate(spec)])[0]
     except Exception as e:
         raise argparse.ArgumentTypeError(f"bad fault {text!r} (KIND@AT_S[:DURATION_S[:FORCE_N]][/DURING], KIND in drop, silence, protective_stop, force_spike, DURING in servo, stop): {e}")
 
@@ -96,6 +100,7 @@ def build_controller(args: argparse.Namespace) -> FakeURController:
     if args.surface == "twin":
         from liverfsm.cancel import CancelScope
         from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
+        from liverfsm.drivers.sim.robot import SimRobot
 
         sim = SimSettings(profile=args.profile, seed=args.seed)
         if args.start_mm is not None:
@@ -105,6 +110,8 @@ def build_controller(args: argparse.Namespace) -> FakeURController:
         arm = rig.robot.arm  # the same SimArm (surface, tool error, sensor) the sim backend drives
         params = params.model_copy(update={"T_flange_from_probe": rig.calibration.T_flange_from_probe})
         return FakeURController(params, arm)
+    from liverfsm.drivers.sim.robot import SimArm
+
     start = args.start_mm if args.start_mm is not None else (500.0, 0.0, 250.0)
     T0 = probe_down_pose(np.asarray(start, dtype=float))
     arm = SimArm(PlaneSurface(args.surface_z_mm, args.surface_slope, start[0]), arm_params_for(args.profile), args.seed, T0)
