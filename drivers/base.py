@@ -31,6 +31,10 @@ class RobotTick:
     in_contact: bool
 
 
+# The quantity a force monitor limits (``Monitor.limits``, ``Watchdogs.limit``): |RobotTick.force_n| (N).
+FORCE_NORM_N = "force_norm_n"
+
+
 @dataclass(slots=True)
 class ProbeTick:
     """What the probe hands the watchdogs per delivered frame (stall and dropout monitors)."""

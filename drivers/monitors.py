@@ -13,7 +13,7 @@ from typing import Any
 
 from pydantic import Field, model_validator
 
-from liverfsm.drivers.base import ProbeTick, RobotTick
+from liverfsm.drivers.base import FORCE_NORM_N, ProbeTick, RobotTick
 from liverfsm.drivers.safety import MAX_CONTACT_FORCE_N, workspace_problems
 from liverfsm.watchdog import Monitor, MonitorParams, Trip
 
@@ -33,6 +33,9 @@ class ForceLimit(Monitor):
     def __init__(self, name: str, params: ForceLimitParams) -> None:
         super().__init__(name, params)
         self._limit = float(params.max_force_n)
+
+    def limits(self) -> dict[str, float]:
+        return {FORCE_NORM_N: self._limit}
 
     def check(self, sample: Any) -> Trip | None:
         if type(sample) is not RobotTick:

@@ -48,6 +48,11 @@ class Resources:
     def restore(self, snapshot: dict[str, Any]) -> None:
         """Restore a snapshot when a run resumes."""
 
+    def settings_used(self) -> dict[str, Any]:
+        """What summary.json (and ``liverfsm review``) records as this run's ``seed`` and
+        ``profile``: the values the backend resolved, defaults included; empty if it has none."""
+        return {}
+
     def close(self) -> None:
         """Release drivers; called once, also after an abort."""
 

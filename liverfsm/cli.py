@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import datetime as dt
+import io
 import json
 import os
 import re
@@ -23,6 +24,7 @@ from pydantic import BaseModel, ValidationError
 
 from liverfsm.backend import RunOptions
 from liverfsm.engine import EXIT_BAD_INPUT, EXIT_FAILURE, Engine, one_line
+from liverfsm.events import ConsoleSink
 from liverfsm.files import FileProblem, read_regular_text
 from liverfsm.record import RunDirError, lock_run_dir
 from liverfsm.graph import to_dot, to_mermaid
@@ -30,6 +32,7 @@ from liverfsm.mission import LoadedMission, Mission, load_mission
 from liverfsm.operator import AutoApprove, TerminalOperator
 from liverfsm.plugin import RegistryError, command_entry_points, state_registry
 from liverfsm.review import add_parser as add_review_parser
+from liverfsm.review import print_summary
 from liverfsm.yamlsource import SourceError
 
 
@@ -82,49 +85,22 @@ def _default_run_dir(name: str) -> Path:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    """Check, then run a mission; live lines of what happens (unless ``--quiet``), then its summary."""
     resume = Path(args.resume) if args.resume else None
     overrides = list(args.set or [])
-    if resume is not None:
-        info_path = resume / "run.json"
-        if not info_path.exists():
-            return _bad(f"{resume}: not a run directory with a checkpoint (no run.json)")
-        if not (resume / "checkpoint" / "state.json").exists():
-            return _bad(f"{resume}: no completed state to resume after (no checkpoint)")
-        try:
-            info = RunInfo.model_validate_json(read_regular_text(info_path))
-        except FileProblem as exc:
-            return _bad(str(exc))
-        except ValidationError as exc:
-            return _bad(f"{info_path}:1: {one_line(exc)}")
-        mission_path = resume / "mission.yaml"
-        options = info.options
-        base_dir = info.base_dir
-    else:
-        if not args.mission:
-            return _bad("liverfsm run: a MISSION file (or --resume RUN_DIR) is required")
-        mission_path = Path(args.mission)
-        options = RunOptions(seed=args.seed, profile=args.profile, faults=list(args.fault or []))
-        base_dir = None
+    source = _run_source(args, resume)
+    if isinstance(source, int):
+        return source
+    mission_path, options, base_dir = source
     try:
         mission = load_mission(mission_path, overrides, backend_override=args.backend)
     except SourceError as exc:
         return _print_problems(exc)
     if base_dir is not None:
         mission.base_dir = base_dir
-    fault_problems = _fault_state_problems(options.faults, mission)
-    if fault_problems:
-        for line in fault_problems:
-            print(line, file=sys.stderr)
-        return EXIT_BAD_INPUT
-    needs_operator = [n for n, rs in mission.states.items() if rs.spec.approve]
-    if args.autonomy == "supervised" and needs_operator and not sys.stdin.isatty():
-        return _bad(
-            f"{mission_path}: states {', '.join(needs_operator)} need operator approval but no terminal is attached; "
-            "run with a terminal or --autonomy full"
-        )
-    viewer = None if args.viewer in (None, "none") else args.viewer
-    if viewer not in (None, "spawn") and not VIEWER_RE.match(viewer):
-        return _bad(f"--viewer {viewer[:80]!r}: expected 'spawn', 'none' or a rerun gRPC address such as rerun+http://127.0.0.1:9876/proxy")
+    problem = _run_problem(args, mission, mission_path, options)
+    if problem is not None:
+        return problem
     run_dir = Path(args.out) if args.out else _default_run_dir(mission.name)
     try:
         lock = lock_run_dir(run_dir)
@@ -143,22 +119,20 @@ def cmd_run(args: argparse.Namespace) -> int:
         (run_dir / "mission.yaml").write_text(yaml.safe_dump(mission.document.data, sort_keys=False))
         (run_dir / "run.json").write_text(info.model_dump_json(indent=1))
     except OSError as exc:
+        lock.close()
         return _bad(f"--out {run_dir}: cannot write the run directory: {exc.strerror or exc}")
     if resume is not None:
-        try:  # the engine checks the checkpoint (exit 2 if it is not this mission's); this only tells the user
-            state = json.loads(read_regular_text(resume / "checkpoint" / "state.json"))
-            _say(f"resuming {resume} after state {state['completed']} ({state['outcome']}); continuing at {state['next_state']}")
-        except (ValueError, KeyError, TypeError):
-            pass
-    operator = TerminalOperator() if args.autonomy == "supervised" else AutoApprove()
+        _say_resuming(resume)
+    viewer = None if args.viewer in (None, "none") else args.viewer
     engine = Engine(
         mission,
         run_dir,
         options=options,
-        operator=operator,
+        operator=TerminalOperator() if args.autonomy == "supervised" else AutoApprove(),
         record=not args.no_record,
         viewer=viewer,
         resume_from=resume,
+        sinks=[] if args.quiet else [ConsoleSink(_say)],
     )
     _say(f"running {mission.name} -> {run_dir}")
     try:
@@ -167,9 +141,69 @@ def cmd_run(args: argparse.Namespace) -> int:
         lock.close()
     if result.exit_code == EXIT_BAD_INPUT and result.reason:
         return _bad(result.reason)
-    reason = f" ({result.reason})" if result.reason else ""
-    _say(f"{result.outcome}: final state {result.final_state}{reason}; see {run_dir}/summary.json")
+    if args.quiet:
+        reason = f" ({result.reason})" if result.reason else ""
+        _say(f"{result.outcome}: final state {result.final_state}{reason}; see {run_dir}/summary.json")
+    else:
+        _say_summary(run_dir)
     return result.exit_code
+
+
+def _run_source(args: argparse.Namespace, resume: Path | None) -> "tuple[Path, RunOptions, str | None] | int":
+    """The mission file, options and base folder to run (a resume's from its run.json), or an exit status."""
+    if resume is None:
+        if not args.mission:
+            return _bad("liverfsm run: a MISSION file (or --resume RUN_DIR) is required")
+        return Path(args.mission), RunOptions(seed=args.seed, profile=args.profile, faults=list(args.fault or [])), None
+    info_path = resume / "run.json"
+    if not info_path.exists():
+        return _bad(f"{resume}: not a run directory with a checkpoint (no run.json)")
+    if not (resume / "checkpoint" / "state.json").exists():
+        return _bad(f"{resume}: no completed state to resume after (no checkpoint)")
+    try:
+        info = RunInfo.model_validate_json(read_regular_text(info_path))
+    except FileProblem as exc:
+        return _bad(str(exc))
+    except ValidationError as exc:
+        return _bad(f"{info_path}:1: {one_line(exc)}")
+    return resume / "mission.yaml", info.options, info.base_dir
+
+
+def _run_problem(args: argparse.Namespace, mission: LoadedMission, mission_path: Path, options: RunOptions) -> int | None:
+    """Exit 2 for what the mission check cannot see: faults, approval without a terminal, the viewer."""
+    fault_problems = _fault_state_problems(options.faults, mission)
+    if fault_problems:
+        for line in fault_problems:
+            print(line, file=sys.stderr)
+        return EXIT_BAD_INPUT
+    needs_operator = [n for n, rs in mission.states.items() if rs.spec.approve]
+    if args.autonomy == "supervised" and needs_operator and not sys.stdin.isatty():
+        return _bad(
+            f"{mission_path}: states {', '.join(needs_operator)} need operator approval but no terminal is attached; "
+            "run with a terminal or --autonomy full"
+        )
+    viewer = None if args.viewer in (None, "none") else args.viewer
+    if viewer not in (None, "spawn") and not VIEWER_RE.match(viewer):
+        return _bad(f"--viewer {viewer[:80]!r}: expected 'spawn', 'none' or a rerun gRPC address such as rerun+http://127.0.0.1:9876/proxy")
+    return None
+
+
+def _say_resuming(resume: Path) -> None:
+    try:  # the engine checks the checkpoint (exit 2 if it is not this mission's); this only tells the user
+        state = json.loads(read_regular_text(resume / "checkpoint" / "state.json"))
+        _say(f"resuming {resume} after state {state['completed']} ({state['outcome']}); continuing at {state['next_state']}")
+    except (ValueError, KeyError, TypeError):
+        pass
+
+
+def _say_summary(run_dir: Path) -> None:
+    """The summary ``liverfsm review`` prints (a closed stdout is not the run's failure)."""
+    text = io.StringIO()
+    try:
+        print_summary(run_dir, text)
+    except (OSError, ValueError) as exc:  # summary.json unreadable: the run's own result says why
+        text.write(f"summary: {exc}\n")
+    _say(text.getvalue().rstrip("\n"))
 
 
 def _fault_state_problems(faults: list[str], mission: LoadedMission) -> list[str]:
@@ -317,6 +351,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--autonomy", choices=["supervised", "full"], default="supervised", help="supervised: states marked approve wait for the operator")
     p.add_argument("--no-record", action="store_true", help="do not write run.rrd")
     p.add_argument("--viewer", default=None, help="stream live: 'spawn' or a rerun gRPC address")
+    p.add_argument("--quiet", action="store_true", help="no live lines and no closing summary: only the run's one-line result")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     p.set_defaults(func=cmd_run)
 

@@ -20,6 +20,7 @@ from pydantic import BaseModel
 
 from liverfsm.cancel import CancelScope
 from liverfsm.clock import Clock
+from liverfsm.events import EventSink, StateLogging, log_event
 
 if TYPE_CHECKING:
     from liverfsm.record import RunRecorder
@@ -44,11 +45,13 @@ class Context:
         recorder: "RunRecorder | None" = None,
         resources: Any = None,
         values: dict[str, Any] | None = None,
+        events: EventSink | None = None,
     ) -> None:
         self.clock = clock
         self.scope = scope
         self.recorder = recorder
         self.resources = resources
+        self.events: EventSink = events if events is not None else StateLogging()  # the engine passes the run's sinks
         self._values: dict[str, Any] = dict(values or {})
         # Who runs and what it may write, per thread: the engine binds each state's worker, so
         # an abandoned worker finishing late cannot unbind (or write for) the next state.
@@ -88,8 +91,10 @@ class Context:
         self.scope.check()
 
     def log(self, message: str, level: str = "INFO") -> None:
-        if self.recorder is not None:
-            self.recorder.log_text(message, level=level, state=self.state_name)
+        """A state's message (DEBUG, INFO, WARN, ERROR): a ``log`` event (state, attempt, level, text)
+        to the run's sinks: events.jsonl, stdlib logging ``liverfsm.state.<name>``, the recording,
+        ``liverfsm run``'s terminal."""
+        self.events.emit(log_event(self.state_name, self.attempt, level, message, self.clock.now()))
 
     @property
     def state_name(self) -> str | None:

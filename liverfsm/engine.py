@@ -1,72 +1,66 @@
 """The engine: a checked mission run as a ``transitions`` state machine.
 
-Each state runs in a worker thread bound to its own cancel token. Timeouts (on the mission
-clock and on the wall clock), watchdog trips and signals cancel that token, so the state's
-next driver call raises; a state that does not stop within the grace period is abandoned
-(its token stays cancelled, so it cannot drive anything) and the mission routes to its safe
-state. Outcomes pick transitions; listed outcomes retry with backoff; an exception or an
-undeclared outcome is recorded and aborts to the safe state, which runs with the watchdogs
-disarmed (trips are still recorded) under a timeout of its own.
+The machine is built from the mission's one routing table (:func:`liverfsm.routes.routes`):
+one ``on_<trigger>`` per route. Each state runs in a worker thread bound to its own cancel
+token (:class:`liverfsm.runner.StateRunner`). Timeouts (on the mission clock and on the wall
+clock), watchdog trips and signals cancel that token, so the state's next driver call
+raises; a state that does not stop within the grace period is abandoned (its token stays
+cancelled, so it cannot drive anything) and the mission routes to its safe state. An
+attempt's outcome becomes a retry or a trigger by :func:`liverfsm.routes.retry_decision`;
+an exception or an undeclared outcome is recorded and aborts to the safe state, which runs
+with the watchdogs disarmed (trips are still recorded) under a timeout of its own.
+Everything that happens is an :class:`~liverfsm.events.Event` to the run's sinks:
+events.jsonl, the recording, stdlib logging (the states' messages) and whatever the caller
+adds (``liverfsm run``'s terminal lines).
+
+Where ``transitions`` does the work and where it does not:
+
+* The transition event is the machine's own ``after`` callback on every route but the retry
+  self-edges (a retry is its own ``retry`` event, recorded before the backoff).
+* Guards are not ``conditions``. A false guard is an outcome of its own (``guard_failed``)
+  that may retry the state or take its own route, and a guard that raises must send the run
+  to its safe state; a false condition only leaves the machine where it is, and a raising one
+  propagates out of ``trigger``. The engine evaluates the guard after the attempt, and the
+  result picks the trigger.
+* Timeouts are not ``transitions.extensions.states.Timeout``: that fires a timer thread that
+  cannot stop the work; a cancel token makes the state's next driver call raise, and its
+  deadline is on the mission clock (virtual on the sim), which no timer thread sees.
+* The forced moves to the safe state (an engine error, which may strike in any state, and a
+  fault between states) use ``set_state`` and record the same transition event.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import signal
 import threading
 import time
 import traceback
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from transitions import Machine
+from pydantic import BaseModel
+from transitions import EventData, Machine
 
 from liverfsm.backend import Resources, RunOptions
-from liverfsm.cancel import CancelReason, CancelScope, CancelToken, Cancelled
-from liverfsm.context import CheckpointError, Context, load_values, save_values
-from liverfsm.files import FileProblem, read_regular_text
-from liverfsm.graph import graph_edges, graph_nodes
+from liverfsm.cancel import CancelReason, CancelScope
+from liverfsm.checkpoint import CHECKPOINT_DIR, BadInput, Checkpoint, mission_identity, one_line, read_checkpoint, write_checkpoint
+from liverfsm.context import Context
+from liverfsm.events import Event, EventSink, JsonlSink, Sinks, StateLogging
 from liverfsm.guard import GuardError
-from liverfsm.mission import GUARD_FAILED, TIMEOUT, LoadedMission
+from liverfsm.mission import LoadedMission, ResolvedState
 from liverfsm.operator import AutoApprove, Operator
 from liverfsm.record import RunRecorder, StateRecord, Summary, utc_now
+from liverfsm.rerun_sink import RerunSink
+from liverfsm.routes import ABORT, EXHAUSTED, GUARD_FAILED, RETRY, TIMEOUT, retry_decision
+from liverfsm.runner import Attempt, StateRunner
 from liverfsm.watchdog import Trip, Watchdogs
+
+__all__ = ["CHECKPOINT_DIR", "BadInput", "Checkpoint", "Engine", "RunResult", "mission_identity", "one_line"]
 
 EXIT_SUCCESS, EXIT_FAILURE, EXIT_BAD_INPUT = 0, 1, 2
 # SIGHUP (a dropped SSH session) is handled like SIGTERM: the safe state runs, then exit 128 + 1
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 EXIT_SIGNAL = {signal.SIGINT: 130, signal.SIGTERM: 143, signal.SIGHUP: 129}
-CHECKPOINT_DIR = "checkpoint"
-
-
-class Checkpoint(BaseModel):
-    """checkpoint/state.json: where a resumed run continues, and the mission it belongs to."""
-
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-    mission: str = Field(max_length=200)
-    mission_version: str = Field(max_length=200)
-    mission_hash: str = Field(pattern=r"^[0-9a-f]{64}$", description="mission_identity() of the run that wrote it")
-    completed: str = Field(max_length=200)
-    outcome: str = Field(max_length=200)
-    next_state: str = Field(max_length=200)
-    t_s: float = Field(ge=0, le=1e7, description="mission clock (s); a run is hours, not centuries")
-    snapshot: dict[str, Any] = {}
-
-
-def mission_identity(mission: LoadedMission) -> str:
-    """What binds a checkpoint to its mission: name, version, drivers and inputs (sha256).
-
-    States, routes and params are left out on purpose: a resume may fix a param or stop
-    elsewhere (``--set``), and the evaluation resumes one prefix with several variants; it
-    may not swap the mission, the rig or the patient's data under a checkpoint.
-    """
-    m = mission.model
-    doc = {"name": m.mission.name, "version": str(m.mission.version), "drivers": m.drivers.model_dump(mode="json"), "inputs": m.inputs}
-    return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()
 
 
 class RunResult(BaseModel):
@@ -75,12 +69,6 @@ class RunResult(BaseModel):
     exit_code: int
     run_dir: str
     reason: str | None = None
-
-
-@dataclass
-class Attempt:
-    outcome: str | None  # None when cancelled or failed
-    reason: CancelReason | None = None
 
 
 class _Model:
@@ -103,10 +91,12 @@ class Engine:
         cancel_grace_s: float = 2.0,
         resume_from: Path | None = None,
         resume_at: str | None = None,
+        sinks: Sequence[EventSink] = (),
     ) -> None:
         """``resume_at`` (with ``resume_from``) starts the resumed run at that state instead of the
         checkpoint's ``next_state``: a run stopped early (say ``Acquire.on.done=Done``) can then be
-        continued at ``Register``, and several resumes can share one prefix (the evaluation does)."""
+        continued at ``Register``, and several resumes can share one prefix (the evaluation does).
+        ``sinks`` hear every event after events.jsonl, the recording and logging have."""
         if resume_at is not None and resume_from is None:
             raise ValueError("resume_at needs resume_from")
         if resume_at is not None and resume_at not in mission.states:
@@ -127,6 +117,7 @@ class Engine:
             resumed_from=str(resume_from) if resume_from else None,
         )
         self.recorder = RunRecorder(self.run_dir, self.summary, record=record, viewer=viewer)
+        self.events = Sinks([JsonlSink(self.recorder), RerunSink(self.recorder, mission), StateLogging(), *sinks])
         self.watchdogs = Watchdogs(
             [cls(label, params) for label, cls, params in mission.monitors], self.scope, on_trip=self._on_trip
         )
@@ -141,56 +132,70 @@ class Engine:
         self.machine = Machine(
             model=self._model,
             states=list(mission.states),
-            transitions=[{"trigger": f"on_{t}", "source": s, "dest": d} for s, t, d in mission.transitions()],
+            transitions=[
+                {"trigger": f"on_{r.trigger}", "source": r.source, "dest": r.dest, "after": None if r.trigger == RETRY else self._moved}
+                for r in mission.routes()
+            ],
             initial=mission.model.initial,
             queued=True,
             auto_transitions=False,
             ignore_invalid_triggers=False,
+            send_event=True,
         )
+        # what a run holds once its backend is open (run() sets them)
+        self._resources: Resources
+        self._ctx: Context
+        self._runner: StateRunner
+
+    def _emit(self, kind: str, text: str | None = None, level: str = "INFO", **fields: Any) -> None:
+        self.events.emit(Event(kind, fields, text, level, self.recorder.now()))
 
     # -- public -----------------------------------------------------------------------------
     def run(self) -> RunResult:
         wall0 = time.monotonic()
         previous = self._install_signals()
         resources: Resources | None = None
-        result: RunResult | None = None
         try:
             self.recorder.on_write_error = self._on_write_error
-            self.recorder.event("run_started", mission=self.mission.name, run_dir=str(self.run_dir))
-            self.recorder.log("mission/graph", graph_edges(self.mission), static=True)
-            self.recorder.log("mission/graph", graph_nodes(self.mission))
+            self._emit("run_started", mission=self.mission.name, run_dir=str(self.run_dir))
             try:
-                resources = self.mission.backend.open(
-                    self.mission.backend_settings, self.options, self.scope, self.watchdogs
-                )
+                resources = self.mission.backend.open(self.mission.backend_settings, self.options, self.scope, self.watchdogs)
             except (ValueError, FileNotFoundError) as exc:  # bad settings or options: one line, exit 2
-                result = self._finish("aborted", None, f"backend: {one_line(exc)}", EXIT_BAD_INPUT, wall0)
-                return result
+                return self._finish("aborted", None, f"backend: {one_line(exc)}", EXIT_BAD_INPUT, wall0)
             self.recorder.set_clock(resources.clock.now)
-            ctx = Context(resources.clock, self.scope, self.recorder, resources)
+            self._record_settings_used(resources)
+            self._resources = resources
+            self._ctx = Context(resources.clock, self.scope, self.recorder, resources, events=self.events)
+            self._runner = StateRunner(self.scope, resources.clock, self.events, self.cancel_grace_s)
             try:
-                start = self._prepare(ctx, resources)
+                start = self._prepare()
             except BadInput as exc:
-                self.recorder.event("bad_input", error=str(exc))
-                result = self._finish("aborted", None, str(exc), EXIT_BAD_INPUT, wall0)
-                return result
-            result = self._loop(ctx, resources, start, wall0)
-            return result
+                self._emit("bad_input", error=str(exc))
+                return self._finish("aborted", None, str(exc), EXIT_BAD_INPUT, wall0)
+            return self._loop(start, wall0)
         except BaseException as exc:  # never leave files unfinished
-            self.recorder.event("error", where="engine", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
-            result = self._finish("aborted", getattr(self._model, "state", None), f"engine error: {exc}", EXIT_FAILURE, wall0)
-            return result
+            self._emit("error", where="engine", error=f"{type(exc).__name__}: {exc}", traceback=traceback.format_exc())
+            return self._finish("aborted", getattr(self._model, "state", None), f"engine error: {exc}", EXIT_FAILURE, wall0)
         finally:
             if resources is not None:
                 try:
                     resources.close()
                 except Exception as exc:  # a failing close must not hide the run's result
-                    self.recorder.event("error", where="close", error=str(exc))
+                    self._emit("error", where="close", error=str(exc))
             self._restore_signals(previous)
             self.recorder.close()
 
+    def _record_settings_used(self, resources: Resources) -> None:
+        """summary.json's seed and profile as the backend resolved them (the sim's defaults when
+        the command line gave none); resources may be duck-typed, so the hook is optional."""
+        used = getattr(resources, "settings_used", None)
+        settings = used() if callable(used) else {}
+        self.summary.seed = settings.get("seed", self.summary.seed)
+        self.summary.profile = settings.get("profile", self.summary.profile)
+
     # -- setup ------------------------------------------------------------------------------
-    def _prepare(self, ctx: Context, resources: Resources) -> str:
+    def _prepare(self) -> str:
+        ctx, resources = self._ctx, self._resources
         defaults = resources.default_inputs()
         loaded: dict[str, Any] = {}
         self._input_keys = set(self.mission.inputs) | set(defaults)
@@ -204,18 +209,22 @@ class Engine:
         for key, value in defaults.items():
             if key not in ctx:
                 ctx.set(key, value)
-        start = self.mission.model.initial
-        if self.resume_from is not None:
-            point, values = self._read_checkpoint(self.resume_from / CHECKPOINT_DIR)
-            for key, value in values.items():
-                ctx.set(key, value)
-            try:
-                resources.restore(point.snapshot)
-            except (ValueError, TypeError, KeyError) as exc:
-                raise BadInput(f"{self.resume_from / CHECKPOINT_DIR / 'state.json'}:1: snapshot: {one_line(exc)[:200]}") from None
-            start = point.next_state if self.resume_at is None else self.resume_at
-            self.machine.set_state(start)
-            self.recorder.event("resumed", from_run=str(self.resume_from), after=point.completed, outcome=point.outcome, at=start)
+        if self.resume_from is None:
+            return self.mission.model.initial
+        folder = self.resume_from / CHECKPOINT_DIR
+        ignored: list[str] = []
+        point, values = read_checkpoint(folder, self.mission, self._input_keys, self.resume_at is None, ignored)
+        if ignored:  # written by a state this mission does not have (a variant's plugin): not restored
+            self._emit("checkpoint_keys_ignored", keys=[k[:80] for k in ignored[:20]], count=len(ignored))
+        for key, value in values.items():
+            ctx.set(key, value)
+        try:
+            resources.restore(point.snapshot)
+        except (ValueError, TypeError, KeyError) as exc:
+            raise BadInput(f"{folder / 'state.json'}:1: snapshot: {one_line(exc)[:200]}") from None
+        start = point.next_state if self.resume_at is None else self.resume_at
+        self.machine.set_state(start)
+        self._emit("resumed", from_run=str(self.resume_from), after=point.completed, outcome=point.outcome, at=start)
         return start
 
     def _input_order(self) -> list[str]:
@@ -237,50 +246,17 @@ class Engine:
             visit(key, ())
         return order
 
-    def _read_checkpoint(self, folder: Path) -> tuple[Checkpoint, dict[str, Any]]:
-        """The checkpoint, refused (BadInput, exit 2) unless it is this mission's and holds only
-        what this mission's states write, every model validated."""
-        where = folder / "state.json"
-        try:
-            point = Checkpoint.model_validate_json(read_regular_text(where))
-        except FileProblem as exc:
-            raise BadInput(str(exc)) from None
-        except ValidationError as exc:
-            raise BadInput(f"{where}:1: {one_line(exc)[:300]}") from None
-        m = self.mission.model
-        mine = (m.mission.name, str(m.mission.version), mission_identity(self.mission))
-        theirs = (point.mission, point.mission_version, point.mission_hash)
-        if theirs != mine:
-            what = "mission" if theirs[:2] != mine[:2] else "drivers or inputs"
-            raise BadInput(
-                f"{where}:1: checkpoint of mission {point.mission!r} version {point.mission_version!r} does not match "
-                f"{m.mission.name!r} version {m.mission.version!r} (the {what} differ)"
-            )
-        for name in (point.next_state,) if self.resume_at is None else ():
-            if name not in self.mission.states:
-                raise BadInput(f"{where}:1: state {name[:60]!r} is not in mission {m.mission.name!r}")
-        writes = {k for rs in self.mission.states.values() if rs.plugin for k in rs.plugin.writes} - self._input_keys
-        ignored: list[str] = []
-        try:
-            values = load_values(folder, allowed=writes, refused=self._input_keys, ignored=ignored)
-        except (CheckpointError, FileProblem, ValidationError, ValueError, OSError, RuntimeError) as exc:
-            text = one_line(exc)
-            raise BadInput(text[:300] if text.startswith(str(folder)) else f"{folder / 'context.json'}:1: {text[:300]}") from None
-        if ignored:  # written by a state this mission does not have (a variant's plugin): not restored
-            self.recorder.event("checkpoint_keys_ignored", keys=[k[:80] for k in ignored[:20]], count=len(ignored))
-        return point, values
-
     # -- the loop ---------------------------------------------------------------------------
-    def _loop(self, ctx: Context, resources: Resources, start: str, wall0: float) -> RunResult:
+    def _loop(self, start: str, wall0: float) -> RunResult:
         """Run states until a terminal. Whatever raises here (a checkpoint or summary write, a
         transition, a driver hook) still routes the run through its safe state, once."""
         current = start
         while True:
             try:
-                step = self._step(ctx, resources, current, wall0)
+                step = self._step(current, wall0)
             except Exception as exc:
                 detail = f"engine error in {current}: {type(exc).__name__}: {one_line(exc)[:300]}"
-                self.recorder.event("error", where="engine", state=current, error=detail, traceback=traceback.format_exc())
+                self._emit("error", where="engine", state=current, error=detail, traceback=traceback.format_exc())
                 if self._safe_ran or current == self.mission.model.safe_state:
                     return self._finish("aborted", current, detail, EXIT_FAILURE, wall0)
                 self._abort = self._abort or CancelReason(kind="error", detail=detail)
@@ -290,22 +266,14 @@ class Engine:
                 return step
             current = step
 
-    def _goto_safe(self, current: str, why: str) -> str:
-        safe = self.mission.model.safe_state
-        self.machine.set_state(safe)
-        self.recorder.event("transition", source=current, trigger=why, dest=safe)
-        self.recorder.log("mission/graph", graph_nodes(self.mission, safe))
-        return safe
-
-    def _step(self, ctx: Context, resources: Resources, current: str, wall0: float) -> "str | RunResult":
+    def _step(self, current: str, wall0: float) -> "str | RunResult":
         """Run state ``current``; the next state's name, or the run's result at a terminal."""
         m = self.mission.model
-        rs = self.mission.states[current]
-        spec = rs.spec
+        spec = self.mission.states[current].spec
         if spec.terminal is not None:
             outcome = "aborted" if self._abort is not None else spec.terminal
             code = EXIT_SUCCESS if outcome == "success" else EXIT_FAILURE
-            self.recorder.event("terminal", state=current, terminal=spec.terminal)
+            self._emit("terminal", state=current, terminal=spec.terminal)
             # a failure names why: the abort, else the outcome that routed the run to its safe state
             reason = self._abort.detail if self._abort else self._routed_to_safe if spec.terminal == "failure" else None
             return self._finish(outcome, current, reason, code, wall0)
@@ -315,178 +283,127 @@ class Engine:
         if (self._abort is not None or self._signal is not None) and not is_safe:
             # a fault or signal between states (a write failure, a signal during a transition)
             self._abort = self._abort or CancelReason(kind="signal", detail=f"{_signal_name(self._signal)} received")
-            return self._goto_safe(current, "abort")
+            return self._goto_safe(current, ABORT)
         if spec.approve and not is_safe and not self._approved(current, spec.description or (spec.plugin or "")):
             self._abort = CancelReason(kind="operator", detail=f"operator declined {current}")
-            self.recorder.event("operator_declined", state=current)
-            return self._fire("abort", current)
-        record = StateRecord(name=current, started=utc_now(), started_s=resources.clock.now())
+            self._emit("operator_declined", state=current)
+            return self._fire(ABORT)
+        clock = self._resources.clock
+        record = StateRecord(name=current, started=utc_now(), started_s=clock.now())
         wall_entered = time.monotonic()
         self.summary.states.append(record)
         if is_safe:
             self._safe_ran = True
-        trigger, reason = self._run_state(ctx, resources, current, record, is_safe)
-        record.ended, record.ended_s = utc_now(), resources.clock.now()
+        trigger, reason = self._run_state(current, record, is_safe)
+        record.ended, record.ended_s = utc_now(), clock.now()
         record.duration_s = record.ended_s - record.started_s
         record.wall_s = time.monotonic() - wall_entered
-        record.outcome = trigger if reason is None or trigger != "abort" else f"abort ({reason.kind})"
+        record.outcome = trigger if reason is None or trigger != ABORT else f"abort ({reason.kind})"
         record.reason = reason.detail if reason else None
-        self.recorder.event("state_left", state=current, outcome=record.outcome, attempts=record.attempts, duration_s=record.duration_s)
+        self._emit("state_left", state=current, outcome=record.outcome, attempts=record.attempts, duration_s=record.duration_s)
         self.recorder.write_summary()
-        if is_safe and trigger == "abort":  # the safe state itself failed: stop here
+        if is_safe and trigger == ABORT:  # the safe state itself failed: stop here
             return self._finish("aborted", current, reason.detail if reason else "safe state failed", EXIT_FAILURE, wall0)
-        if trigger == "abort" and self._abort is None:
+        if trigger == ABORT and self._abort is None:
             self._abort = reason
-        if trigger != "abort" and not is_safe and self._abort is not None:
-            trigger = "abort"  # a write failure or a signal landed while the state finished
-        nxt = self._fire(trigger, current)
+        if trigger != ABORT and not is_safe and self._abort is not None:
+            trigger = ABORT  # a write failure or a signal landed while the state finished
+        nxt = self._fire(trigger)
         if nxt == m.safe_state and not is_safe and self._abort is None and self._routed_to_safe is None:
             self._routed_to_safe = f"{current}: {record.outcome}"
-        if trigger != "abort" and not is_safe:
-            self._checkpoint(ctx, resources, current, trigger, nxt)
+        if trigger != ABORT and not is_safe:
+            self._checkpoint(current, trigger, nxt)
         return nxt
 
-    def _fire(self, trigger: str, current: str) -> str:
+    def _goto_safe(self, current: str, why: str) -> str:
+        safe = self.mission.model.safe_state
+        self.machine.set_state(safe)
+        self._transition(current, why, safe)
+        return safe
+
+    def _fire(self, trigger: str) -> str:
+        """Fire ``on_<trigger>``; the machine's ``after`` callback records the transition."""
         self._model.trigger(f"on_{trigger}")
-        nxt = self._model.state
-        self.recorder.event("transition", source=current, trigger=trigger, dest=nxt)
-        self.recorder.log("mission/state", _graph_doc(f"**{nxt}**  (from {current} on {trigger})"))
-        self.recorder.log("mission/graph", graph_nodes(self.mission, nxt))
-        self.recorder.log_text(f"{current} --{trigger}--> {nxt}", level="WARN" if trigger in ("abort", "exhausted") else "INFO")
-        return nxt
+        return self._model.state
 
-    def _run_state(
-        self, ctx: Context, resources: Resources, name: str, record: StateRecord, is_safe: bool
-    ) -> tuple[str, CancelReason | None]:
+    def _moved(self, event: EventData) -> None:
+        """transitions' ``after`` callback of every route but the retry self-edges."""
+        assert event.transition is not None
+        self._transition(event.transition.source, event.event.name.removeprefix("on_"), event.transition.dest)
+
+    def _transition(self, source: str, trigger: str, dest: str) -> None:
+        level = "WARN" if trigger in (ABORT, EXHAUSTED) else "INFO"
+        self._emit("transition", f"{source} --{trigger}--> {dest}", level, source=source, trigger=trigger, dest=dest)
+
+    def _run_state(self, name: str, record: StateRecord, is_safe: bool) -> tuple[str, CancelReason | None]:
         """Run a state with its retries; return the trigger to fire and why, if aborted."""
-        rs = self.mission.states[name]
-        spec = rs.spec
-        retry = spec.retry
+        spec = self.mission.states[name].spec
         attempt = 0
         while True:
             attempt += 1
             record.attempts = attempt
-            result = self._attempt(ctx, resources, name, attempt, is_safe)
-            if result.outcome is None:
-                reason = result.reason or CancelReason(kind="error", detail="no outcome")
-                if reason.kind == "timeout" and not is_safe:
-                    outcome = TIMEOUT
-                else:
-                    return "abort", reason
-            else:
+            result = self._attempt(name, attempt, is_safe)
+            if result.outcome is not None:
                 outcome = result.outcome
+            elif result.reason is not None and result.reason.kind == "timeout" and not is_safe:
+                outcome = TIMEOUT
+            else:
+                return ABORT, result.reason or CancelReason(kind="error", detail="no outcome")
             if is_safe:
                 return outcome, None
-            if retry is not None and outcome in retry.on:
-                if attempt <= retry.max:
-                    delay = retry.delay_s(attempt)
-                    self.recorder.event("retry", state=name, attempt=attempt + 1, after=outcome, backoff_s=delay)
-                    self.recorder.log_text(f"retry {attempt + 1}/{retry.max + 1} of {name} after {outcome} (backoff {delay:g} s)", level="WARN")
-                    stopped = self._backoff(resources, delay)
-                    if stopped is not None:
-                        return "abort", stopped
-                    self._model.trigger("on_retry")
-                    continue
-                self.recorder.event("retries_exhausted", state=name, attempts=attempt, last=outcome)
-                if retry.exhausted is None and outcome in spec.on:
-                    return outcome, None  # the outcome's own route, now that retrying is over
-                return "exhausted", None
-            if outcome == TIMEOUT and TIMEOUT not in spec.on:
-                return "abort", result.reason
-            return outcome, None
+            decision = retry_decision(spec, outcome, attempt)
+            if decision.trigger != RETRY:
+                if decision.exhausted:
+                    self._emit("retries_exhausted", state=name, attempts=attempt, last=outcome)
+                return decision.trigger, result.reason if decision.trigger == ABORT else None
+            assert spec.retry is not None
+            delay = decision.backoff_s
+            text = f"retry {attempt + 1}/{spec.retry.max + 1} of {name} after {outcome} (backoff {delay:g} s)"
+            self._emit("retry", text, "WARN", state=name, attempt=attempt + 1, after=outcome, backoff_s=delay)
+            stopped = self._runner.backoff(delay, self._signal_stop())
+            if stopped is not None:
+                return ABORT, stopped
+            self._model.trigger(f"on_{RETRY}")
 
-    def _attempt(self, ctx: Context, resources: Resources, name: str, attempt: int, is_safe: bool) -> Attempt:
+    def _attempt(self, name: str, attempt: int, is_safe: bool) -> Attempt:
+        """One attempt: its token, the state announced, the plugin run, the guard applied."""
         rs = self.mission.states[name]
-        assert rs.plugin is not None and rs.params is not None
         timeout = rs.spec.timeout_s or (self.mission.model.safe_timeout_s if is_safe else None)
-        clock = resources.clock
-        token = CancelToken(now=clock.now, deadline_s=clock.now() + timeout if timeout else None)
-        if self._signal is not None and not is_safe:
-            token.cancel(CancelReason(kind="signal", detail=f"signal {self._signal}"))
-        self.scope.enter(token)
+        token = self._runner.enter(timeout, None if is_safe else self._signal_stop())
         self.watchdogs.armed = not is_safe
         self._in_safe_state = is_safe
-        resources.on_state(name)
-        self.recorder.event("state_entered", state=name, attempt=attempt, plugin=rs.spec.plugin, timeout_s=timeout)
-        self.recorder.log("mission/state", _graph_doc(f"**{name}**  (attempt {attempt})"))
-        self.recorder.log("mission/graph", graph_nodes(self.mission, name))
-        instance = rs.plugin(name, rs.params)
-        box: dict[str, Any] = {}
-
-        def work() -> None:
-            self.scope.bind_thread(token)
-            ctx.bind(name, rs.plugin.writes, attempt)
-            try:
-                box["outcome"] = instance.run(ctx)
-            except Cancelled as exc:
-                box["cancelled"] = exc.reason
-            except BaseException as exc:  # a plugin's bug must not take the run down
-                box["error"] = exc
-                box["traceback"] = traceback.format_exc()
-            finally:
-                ctx.bind(None, None)
-
-        wall0 = time.monotonic()
-        worker = threading.Thread(target=work, name=f"state-{name}", daemon=True)
-        worker.start()
-        cancelled_at: float | None = None
-        while worker.is_alive():
-            worker.join(0.005)
-            now = time.monotonic()
-            if timeout is not None and now - wall0 > timeout:
-                token.cancel(CancelReason(kind="timeout", detail=f"{name} ran past its {timeout:g} s timeout (wall clock)"))
-            if token.is_cancelled():
-                cancelled_at = cancelled_at or now
-                if now - cancelled_at > self.cancel_grace_s:
-                    self.recorder.event("abandoned", state=name, grace_s=self.cancel_grace_s, reason=token.reason.model_dump() if token.reason else None)
-                    return Attempt(None, token.reason)
-        wall = time.monotonic() - wall0
-        if "error" in box:
-            exc = box["error"]
-            self.recorder.event("error", state=name, attempt=attempt, error=f"{type(exc).__name__}: {exc}", traceback=box["traceback"])
-            self.recorder.log_text(f"{name} raised {type(exc).__name__}: {exc}", level="ERROR")
-            return Attempt(None, CancelReason(kind="error", detail=f"{name}: {type(exc).__name__}: {exc}"))
-        if "cancelled" in box or "outcome" not in box:
-            reason = box.get("cancelled") or token.reason or CancelReason(kind="error", detail="stopped")
-            self.recorder.event("cancelled", state=name, attempt=attempt, reason=reason)
-            self.recorder.log_text(f"{name} stopped: {reason.kind}: {reason.detail}", level="WARN")
-            return Attempt(None, reason)
-        outcome = box["outcome"]
-        if outcome not in rs.plugin.outcomes:
-            detail = f"{name} returned {outcome!r}, which plugin {rs.spec.plugin!r} does not declare"
-            self.recorder.event("error", state=name, error=detail)
-            return Attempt(None, CancelReason(kind="error", detail=detail))
-        if token.is_cancelled() and token.reason is not None and token.reason.kind != "timeout":
-            # a signal or trip that landed after the work finished still aborts
-            return Attempt(None, token.reason)
+        self._resources.on_state(name)
+        self._emit("state_entered", state=name, attempt=attempt, plugin=rs.spec.plugin, timeout_s=timeout)
+        result = self._runner.run(self._ctx, rs, attempt, token, timeout)
+        if result.outcome is None:
+            return result
         if rs.guard is not None:
-            try:
-                ok = rs.guard.evaluate(ctx.get)
-            except Exception as exc:  # GuardError, a missing key, anything: the safe state runs
-                text = str(exc) if isinstance(exc, (GuardError, KeyError)) else f"{type(exc).__name__}: {one_line(exc)[:200]}"
-                self.recorder.event("error", state=name, error=f"guard: {text}")
-                return Attempt(None, CancelReason(kind="error", detail=f"{name} guard: {text}"))
-            self.recorder.event("guard", state=name, guard=rs.guard.text, value=ok)
-            if not ok:
-                outcome = GUARD_FAILED
-        self.recorder.event("outcome", state=name, attempt=attempt, outcome=outcome, wall_s=wall)
-        return Attempt(outcome, None)
+            guarded = self._guard(rs)
+            if isinstance(guarded, CancelReason):
+                return Attempt(None, guarded, result.wall_s)
+            if not guarded:
+                result.outcome = GUARD_FAILED
+        self._emit("outcome", state=name, attempt=attempt, outcome=result.outcome, wall_s=result.wall_s)
+        return result
 
-    def _backoff(self, resources: Resources, delay_s: float) -> CancelReason | None:
-        """Wait on the mission clock; a signal or trip during the wait aborts."""
-        token = CancelToken()
-        if self._signal is not None:
-            return CancelReason(kind="signal", detail=f"signal {self._signal}")
-        self.scope.enter(token)
-        end = resources.clock.now() + delay_s
-        while resources.clock.now() < end:
-            if token.is_cancelled():
-                return token.reason
-            resources.clock.sleep(min(0.05, end - resources.clock.now()))
-        return token.reason
+    def _guard(self, rs: ResolvedState) -> bool | CancelReason:
+        """The state's guard on the context after its attempt; why not, if it cannot be evaluated."""
+        assert rs.guard is not None
+        try:
+            ok = rs.guard.evaluate(self._ctx.get)
+        except Exception as exc:  # GuardError, a missing key, anything: the safe state runs
+            text = str(exc) if isinstance(exc, (GuardError, KeyError)) else f"{type(exc).__name__}: {one_line(exc)[:200]}"
+            self._emit("error", state=rs.name, error=f"guard: {text}")
+            return CancelReason(kind="error", detail=f"{rs.name} guard: {text}")
+        self._emit("guard", state=rs.name, guard=rs.guard.text, value=ok)
+        return ok
+
+    def _signal_stop(self) -> CancelReason | None:
+        """The cancel reason of a signal already received (it stops the next attempt or backoff at once)."""
+        return CancelReason(kind="signal", detail=f"signal {self._signal}") if self._signal is not None else None
 
     def _approved(self, name: str, description: str) -> bool:
-        self.recorder.event("approval_requested", state=name)
+        self._emit("approval_requested", state=name)
         self._awaiting_operator = True
         try:
             ok = self.operator.approve(name, description)
@@ -494,26 +411,16 @@ class Engine:
             ok = False
         finally:
             self._awaiting_operator = False
-        self.recorder.event("approval", state=name, approved=ok)
+        self._emit("approval", state=name, approved=ok)
         return ok
 
     # -- checkpoints, watchdogs, signals ----------------------------------------------------
-    def _checkpoint(self, ctx: Context, resources: Resources, completed: str, outcome: str, nxt: str) -> None:
-        m = self.mission.model
-        point = Checkpoint(
-            mission=m.mission.name,
-            mission_version=str(m.mission.version),
-            mission_hash=mission_identity(self.mission),
-            completed=completed,
-            outcome=outcome,
-            next_state=nxt,
-            t_s=resources.clock.now(),
-            snapshot=resources.snapshot(),
-        )
+    def _checkpoint(self, completed: str, outcome: str, nxt: str) -> None:
         # inputs are reloaded on resume; only what the states made is saved, with state.json, all or nothing
-        values = {k: v for k, v in ctx.values().items() if k not in self._input_keys}
-        save_values(values, self.run_dir / CHECKPOINT_DIR, also={"state.json": point.model_dump_json(indent=1)})
-        self.recorder.event("checkpoint", completed=completed, next_state=nxt)
+        values = {k: v for k, v in self._ctx.values().items() if k not in self._input_keys}
+        resources = self._resources
+        write_checkpoint(self.run_dir / CHECKPOINT_DIR, self.mission, completed, outcome, nxt, resources.clock.now(), resources.snapshot(), values)
+        self._emit("checkpoint", completed=completed, next_state=nxt)
 
     def _on_write_error(self, detail: str) -> None:
         """A run file could not be written (disk full, I/O error): a fault like a watchdog trip."""
@@ -524,11 +431,11 @@ class Engine:
 
     def _on_trip(self, trip: Trip) -> None:
         self.summary.trips.append(trip.model_dump())
-        self.recorder.event("watchdog_trip", **trip.model_dump(), armed=self.watchdogs.armed)
-        self.recorder.log_text(f"watchdog {trip.monitor}: {trip.value:g} over limit {trip.limit:g} {trip.detail}", level="ERROR")
+        text = f"watchdog {trip.monitor}: {trip.value:g} over limit {trip.limit:g} {trip.detail}"
+        self._emit("watchdog_trip", text, "ERROR", **trip.model_dump(), armed=self.watchdogs.armed)
 
     def _on_signal(self, signum: int, frame: Any) -> None:
-        self.recorder.event("signal", signal=_signal_name(signum), during_safe_state=self._in_safe_state)
+        self._emit("signal", signal=_signal_name(signum), during_safe_state=self._in_safe_state)
         if self._signal is None:
             self._signal = signum
         if self._awaiting_operator:
@@ -559,7 +466,7 @@ class Engine:
         s.outcome, s.final_state, s.reason, s.exit_code = outcome, final_state, reason, code  # type: ignore[assignment]
         s.ended, s.wall_s = utc_now(), time.monotonic() - wall0
         s.mission_time_s = self.recorder.now()
-        self.recorder.event("run_finished", outcome=outcome, final_state=final_state, reason=reason, exit_code=code)
+        self._emit("run_finished", outcome=outcome, final_state=final_state, reason=reason, exit_code=code)
         self.recorder.write_summary()
         return RunResult(outcome=outcome, final_state=final_state, exit_code=code, run_dir=str(self.run_dir), reason=reason)
 
@@ -571,22 +478,5 @@ def _signal_name(signum: int | None) -> str:
         return f"signal {signum}"
 
 
-def one_line(exc: BaseException) -> str:
-    """A pydantic error (``--seed -1`` reaching the backend's settings) as one line, not a report."""
-    if isinstance(exc, ValidationError):
-        return "; ".join(f"{'.'.join(str(p) for p in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors())
-    return " ".join(str(exc).split())
-
-
-class BadInput(Exception):
-    """An input that failed to load (located as file:line); the run stops before anything moves."""
-
-
 class _OperatorInterrupted(Exception):
     """Ctrl-C while the operator prompt waits: treated as a refusal."""
-
-
-def _graph_doc(text: str) -> Any:
-    import rerun as rr
-
-    return rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN)

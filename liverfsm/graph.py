@@ -49,8 +49,8 @@ def to_mermaid(mission: LoadedMission) -> str:
         if name == safe:
             bits.append("SAFE STATE")
         lines.append(f"    {name} : {' / '.join(bits).replace(':', '=')}")
-    aborts = sorted({src for src, trig, _ in mission.transitions() if trig == "abort"})
-    for src, trig, dest in mission.transitions():
+    aborts = sorted({src for src, trig, _ in mission.routes() if trig == "abort"})
+    for src, trig, dest in mission.routes():
         if trig == "abort":
             continue
         lines.append(f"    {src} --> {dest} : {_edge_label(mission, src, trig).replace(':', '=')}")
@@ -82,7 +82,7 @@ def to_dot(mission: LoadedMission) -> str:
         if spec.approve:
             attrs.append("peripheries=2")
         lines.append(f'  "{name}" [{", ".join(attrs)}];')
-    for src, trig, dest in mission.transitions():
+    for src, trig, dest in mission.routes():
         label = _edge_label(mission, src, trig).replace('"', "'")
         style = ', style=dashed, color=orange' if trig == "abort" else (', style=dotted' if trig in ("retry", "exhausted") else "")
         lines.append(f'  "{src}" -> "{dest}" [label="{label}"{style}];')
@@ -95,7 +95,7 @@ def graph_layout(mission: LoadedMission) -> dict[str, tuple[float, float]]:
     routes, the safe state and what follows it on a row below (they are reached from anywhere)."""
     safe = mission.model.safe_state
     routes: dict[str, list[str]] = {name: [] for name in mission.states}
-    for src, trig, dest in mission.transitions():
+    for src, trig, dest in mission.routes():
         if trig != "abort" and dest != safe and src != dest:
             routes[src].append(dest)
     depth = {mission.model.initial: 0}
@@ -149,7 +149,7 @@ def graph_nodes(mission: LoadedMission, current: str | None = None) -> rr.GraphN
 def graph_edges(mission: LoadedMission) -> rr.GraphEdges:
     """The transitions as directed GraphEdges (an abort edge from every state that declares one)."""
     seen: list[tuple[str, str]] = []
-    for src, _, dest in mission.transitions():
+    for src, _, dest in mission.routes():
         if (src, dest) not in seen and src != dest:
             seen.append((src, dest))
     return rr.GraphEdges(seen, graph_type=rr.GraphType.Directed)

@@ -27,14 +27,12 @@ from liverfsm.plugin import (
     monitor_registry,
     state_registry,
 )
+from liverfsm.routes import GUARD_FAILED, TIMEOUT, Route, routes, successors
 from liverfsm.yamlsource import Document, Problem, SourceError, apply_overrides, dotted, load_document
 
 NAME_PATTERN = r"^[A-Za-z][A-Za-z0-9_]*$"
-# Outcomes the engine itself can produce besides a plugin's own.
-GUARD_FAILED = "guard_failed"
 # Mappings a --set may create when the file leaves them out.
 OPTIONAL_SECTIONS = frozenset({"params", "on", "retry", "drivers", "inputs"})
-TIMEOUT = "timeout"
 
 
 class Strict(BaseModel):
@@ -137,21 +135,9 @@ class LoadedMission:
     def name(self) -> str:
         return self.model.mission.name
 
-    def transitions(self) -> list[tuple[str, str, str]]:
-        """(source, trigger, dest) of every outcome route, retry, exhaustion and abort."""
-        out: list[tuple[str, str, str]] = []
-        safe = self.model.safe_state
-        for name, rs in self.states.items():
-            spec = rs.spec
-            for outcome, dest in spec.on.items():
-                out.append((name, outcome, dest))
-            if spec.retry and spec.retry.max > 0:
-                out.append((name, "retry", name))
-                if spec.retry.exhausted is not None or not set(spec.retry.on) <= set(spec.on):
-                    out.append((name, "exhausted", spec.retry.exhausted or safe))
-            if spec.terminal is None and name != safe:
-                out.append((name, "abort", safe))
-        return out
+    def routes(self) -> list[Route]:
+        """The mission's routing table (:func:`liverfsm.routes.routes`)."""
+        return routes(self.model)
 
 
 def _pydantic_message(err: dict[str, Any]) -> str:
@@ -204,85 +190,13 @@ def check_document(doc: Document, base_dir: str = ".") -> LoadedMission:
 
 def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMission:
     problems: list[Problem] = []
-    states: dict[str, ResolvedState] = {}
-    registry = state_registry()
     names = set(model.states)
-
     if model.initial not in names:
         problems.append(doc.problem(("initial",), f"state {model.initial!r} is not defined"))
     if model.safe_state not in names:
         problems.append(doc.problem(("safe_state",), f"state {model.safe_state!r} is not defined"))
-
-    for name, spec in model.states.items():
-        where = ("states", name)
-        rs = ResolvedState(name, spec)
-        states[name] = rs
-        if spec.terminal is not None:
-            for key in ("plugin", "on", "retry", "guard", "timeout_s"):
-                if getattr(spec, key):
-                    problems.append(doc.problem((*where, key), f"a terminal state takes no {key!r}"))
-            if spec.params:
-                problems.append(doc.problem((*where, "params"), "a terminal state takes no params"))
-            continue
-        for outcome, dest in spec.on.items():
-            if dest not in names:
-                problems.append(doc.problem((*where, "on", outcome), f"transition to undefined state {dest!r}"))
-            if name == model.safe_state and dest == name:
-                problems.append(doc.problem((*where, "on", outcome), "the safe state cannot re-enter itself"))
-            elif name == model.safe_state and dest in names and model.states[dest].terminal is None:
-                problems.append(
-                    doc.problem((*where, "on", outcome), f"the safe state must end the run: {dest!r} is not a terminal (route it to a terminal state)")
-                )
-        if spec.plugin is None:
-            problems.append(doc.problem(where, "needs a 'plugin' (or 'terminal: success|failure')"))
-            continue
-        try:
-            rs.plugin = registry.get(spec.plugin)
-        except RegistryError as exc:
-            problems.append(doc.problem((*where, "plugin"), str(exc)))
-            continue
-        try:
-            rs.params = rs.plugin.Params.model_validate(spec.params)
-        except ValidationError as exc:
-            problems.extend(_validation_problems(doc, exc, (*where, "params")))
-        if spec.guard is not None:
-            try:
-                rs.guard = Guard.parse(spec.guard)
-            except GuardError as exc:
-                problems.append(doc.problem((*where, "guard"), f"bad guard: {exc}"))
-        declared = set(rs.plugin.outcomes)
-        extra = {GUARD_FAILED} if spec.guard else set()
-        allowed = declared | extra | {TIMEOUT}
-        for outcome in spec.on:
-            if outcome not in allowed:
-                problems.append(
-                    doc.problem((*where, "on", outcome), f"plugin {spec.plugin!r} has no outcome {outcome!r} (it declares {', '.join(sorted(declared))})")
-                )
-        retry_on = set(spec.retry.on) if spec.retry else set()
-        for i, outcome in enumerate(spec.retry.on if spec.retry else []):
-            if outcome not in allowed:
-                problems.append(doc.problem((*where, "retry", "on", i), f"plugin {spec.plugin!r} has no outcome {outcome!r}"))
-        if spec.retry and spec.retry.exhausted is not None and spec.retry.exhausted not in names:
-            problems.append(doc.problem((*where, "retry", "exhausted"), f"undefined state {spec.retry.exhausted!r}"))
-        if spec.retry and name == model.safe_state and spec.retry.max > 0:
-            problems.append(doc.problem((*where, "retry"), "the safe state cannot retry itself"))
-        for outcome in sorted((declared | extra) - set(spec.on) - retry_on):
-            problems.append(doc.problem((*where, "on"), f"outcome {outcome!r} is not mapped to a next state"))
-        for outcome in sorted(retry_on - set(spec.on)):
-            if spec.retry and spec.retry.max == 0:
-                problems.append(doc.problem((*where, "retry", "max"), f"outcome {outcome!r} only retries but max is 0"))
-        if rs.params is not None:
-            for message in rs.plugin.preflight(rs.params, model.inputs):
-                problems.append(doc.problem((*where, "params"), message))
-            if name == model.safe_state:
-                floor_s = rs.plugin.min_timeout_s(rs.params)
-                timeout_s = spec.timeout_s or model.safe_timeout_s
-                if timeout_s < floor_s:
-                    key = (*where, "timeout_s") if spec.timeout_s else ("safe_timeout_s",)
-                    problems.append(
-                        doc.problem(key, f"the safe state's timeout {timeout_s:g} s is below {floor_s:.3g} s, the time {spec.plugin!r} needs for a full retract")
-                    )
-
+    registry = state_registry()
+    states = {name: _check_state(doc, model, ResolvedState(name, spec), registry, problems) for name, spec in model.states.items()}
     if not any(s.terminal == "success" for s in model.states.values()):
         problems.append(doc.problem(("states",), "no state is 'terminal: success'"))
     safe = model.states.get(model.safe_state)
@@ -296,11 +210,101 @@ def _check_semantics(doc: Document, model: Mission, base_dir: str) -> LoadedMiss
     inputs = _check_inputs(doc, model, base_dir, problems)
 
     if not problems:
-        problems.extend(_check_reachability(doc, model))
-        problems.extend(_check_reads(doc, model, states, set(inputs)))
+        table = routes(model)
+        problems.extend(_check_reachability(doc, model, table))
+        problems.extend(_check_reads(doc, model, table, states, set(inputs)))
     if problems:
         raise SourceError(problems)
     return LoadedMission(doc, model, states, backend, backend_settings, monitors, inputs, base_dir)
+
+
+def _check_state(doc: Document, model: Mission, rs: ResolvedState, registry: Registry[State], problems: list[Problem]) -> ResolvedState:
+    """One state's checks: its routes, plugin, params, guard, outcomes and retry (adds to ``problems``)."""
+    name, spec, where = rs.name, rs.spec, ("states", rs.name)
+    if spec.terminal is not None:
+        for key in ("plugin", "on", "retry", "guard", "timeout_s"):
+            if getattr(spec, key):
+                problems.append(doc.problem((*where, key), f"a terminal state takes no {key!r}"))
+        if spec.params:
+            problems.append(doc.problem((*where, "params"), "a terminal state takes no params"))
+        return rs
+    _check_destinations(doc, model, name, spec, problems)
+    if spec.plugin is None:
+        problems.append(doc.problem(where, "needs a 'plugin' (or 'terminal: success|failure')"))
+        return rs
+    try:
+        rs.plugin = registry.get(spec.plugin)
+    except RegistryError as exc:
+        problems.append(doc.problem((*where, "plugin"), str(exc)))
+        return rs
+    try:
+        rs.params = rs.plugin.Params.model_validate(spec.params)
+    except ValidationError as exc:
+        problems.extend(_validation_problems(doc, exc, (*where, "params")))
+    if spec.guard is not None:
+        try:
+            rs.guard = Guard.parse(spec.guard)
+        except GuardError as exc:
+            problems.append(doc.problem((*where, "guard"), f"bad guard: {exc}"))
+    _check_outcomes(doc, model, rs, problems)
+    if rs.params is not None:
+        for message in rs.plugin.preflight(rs.params, model.inputs):
+            problems.append(doc.problem((*where, "params"), message))
+        if name == model.safe_state:
+            _check_safe_timeout(doc, model, rs, problems)
+    return rs
+
+
+def _check_destinations(doc: Document, model: Mission, name: str, spec: StateSpec, problems: list[Problem]) -> None:
+    """Each ``on`` route names a state; the safe state routes only to terminals."""
+    for outcome, dest in spec.on.items():
+        where = ("states", name, "on", outcome)
+        if dest not in model.states:
+            problems.append(doc.problem(where, f"transition to undefined state {dest!r}"))
+        if name == model.safe_state and dest == name:
+            problems.append(doc.problem(where, "the safe state cannot re-enter itself"))
+        elif name == model.safe_state and dest in model.states and model.states[dest].terminal is None:
+            problems.append(doc.problem(where, f"the safe state must end the run: {dest!r} is not a terminal (route it to a terminal state)"))
+
+
+def _check_outcomes(doc: Document, model: Mission, rs: ResolvedState, problems: list[Problem]) -> None:
+    """Every outcome the state can produce is routed or retried, and every one it names exists."""
+    assert rs.plugin is not None
+    name, spec, where = rs.name, rs.spec, ("states", rs.name)
+    declared = set(rs.plugin.outcomes)
+    extra = {GUARD_FAILED} if spec.guard else set()
+    allowed = declared | extra | {TIMEOUT}
+    for outcome in spec.on:
+        if outcome not in allowed:
+            problems.append(
+                doc.problem((*where, "on", outcome), f"plugin {spec.plugin!r} has no outcome {outcome!r} (it declares {', '.join(sorted(declared))})")
+            )
+    retry_on = set(spec.retry.on) if spec.retry else set()
+    for i, outcome in enumerate(spec.retry.on if spec.retry else []):
+        if outcome not in allowed:
+            problems.append(doc.problem((*where, "retry", "on", i), f"plugin {spec.plugin!r} has no outcome {outcome!r}"))
+    if spec.retry and spec.retry.exhausted is not None and spec.retry.exhausted not in model.states:
+        problems.append(doc.problem((*where, "retry", "exhausted"), f"undefined state {spec.retry.exhausted!r}"))
+    if spec.retry and name == model.safe_state and spec.retry.max > 0:
+        problems.append(doc.problem((*where, "retry"), "the safe state cannot retry itself"))
+    for outcome in sorted((declared | extra) - set(spec.on) - retry_on):
+        problems.append(doc.problem((*where, "on"), f"outcome {outcome!r} is not mapped to a next state"))
+    for outcome in sorted(retry_on - set(spec.on)):
+        if spec.retry and spec.retry.max == 0:
+            problems.append(doc.problem((*where, "retry", "max"), f"outcome {outcome!r} only retries but max is 0"))
+
+
+def _check_safe_timeout(doc: Document, model: Mission, rs: ResolvedState, problems: list[Problem]) -> None:
+    """The safe state's timeout leaves its plugin the time of a full retract."""
+    assert rs.plugin is not None and rs.params is not None
+    spec = rs.spec
+    floor_s = rs.plugin.min_timeout_s(rs.params)
+    timeout_s = spec.timeout_s or model.safe_timeout_s
+    if timeout_s < floor_s:
+        key = ("states", rs.name, "timeout_s") if spec.timeout_s else ("safe_timeout_s",)
+        problems.append(
+            doc.problem(key, f"the safe state's timeout {timeout_s:g} s is below {floor_s:.3g} s, the time {spec.plugin!r} needs for a full retract")
+        )
 
 
 def _check_backend(doc: Document, model: Mission, problems: list[Problem]) -> tuple[Any, BaseModel]:
@@ -371,33 +375,22 @@ def _check_inputs(doc: Document, model: Mission, base_dir: str, problems: list[P
     return out
 
 
-def successors(model: Mission, name: str) -> set[str]:
-    """States that ``name`` can hand over to (outcome routes, retries, exhaustion, abort)."""
-    spec = model.states[name]
-    out = set(spec.on.values())
-    if spec.retry is not None:
-        out.add(name)
-        if spec.retry.exhausted is not None or not set(spec.retry.on) <= set(spec.on):
-            out.add(spec.retry.exhausted or model.safe_state)
-    if spec.terminal is None and name != model.safe_state:
-        out.add(model.safe_state)
-    return out
-
-
-def _check_reachability(doc: Document, model: Mission) -> list[Problem]:
+def _check_reachability(doc: Document, model: Mission, table: list[Route]) -> list[Problem]:
+    nexts = successors(table)
     seen = {model.initial}
     queue = deque([model.initial])
     while queue:
-        for nxt in successors(model, queue.popleft()):
+        for nxt in nexts[queue.popleft()]:
             if nxt not in seen:
                 seen.add(nxt)
                 queue.append(nxt)
     return [doc.problem(("states", n), f"state {n!r} is unreachable from {model.initial!r}") for n in model.states if n not in seen]
 
 
-def _check_reads(doc: Document, model: Mission, states: dict[str, ResolvedState], inputs: set[str]) -> list[Problem]:
+def _check_reads(doc: Document, model: Mission, table: list[Route], states: dict[str, ResolvedState], inputs: set[str]) -> list[Problem]:
     """A state may read only keys that some state before it (or an input) can have written."""
     problems: list[Problem] = []
+    nexts = successors(table)
     # keys possibly written on some path from the initial state into each state
     written: dict[str, set[str]] = {n: set() for n in model.states}
     written_at_entry = {model.initial: set(inputs)}
@@ -408,7 +401,7 @@ def _check_reads(doc: Document, model: Mission, states: dict[str, ResolvedState]
         rs = states[name]
         out = entry | (set(rs.plugin.writes) if rs.plugin else set())
         written[name] = out
-        for nxt in successors(model, name):
+        for nxt in nexts[name]:
             before = written_at_entry.get(nxt)
             after = out | before if before is not None else set(out)
             if before is None or after != before:

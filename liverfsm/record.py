@@ -12,7 +12,8 @@ engine treats it as a fault: the safe state runs, exit 1). Closing is bounded
 what could not be finished, and a run with an invalid recording is never a success.
 
 The recording has three time lines: ``mission_time`` (the mission clock, virtual on the sim),
-``step`` (the events.jsonl sequence number) and ``frame`` (a sequence a domain logger advances
+``step`` (the events.jsonl sequence number of the last engine event; a state's own ``log``
+messages do not advance it) and ``frame`` (a sequence a domain logger advances
 per sensor frame with :meth:`RunRecorder.next_frame`). Domain code adds its own loggers with
 :meth:`RunRecorder.attachment` and flushes them at the end through :meth:`RunRecorder.on_close`.
 """
@@ -167,7 +168,8 @@ class RunRecorder:
         self.write_error: str | None = None  # the first failed write
         self._rrd_problem: str | None = None  # why run.rrd is not valid, found at close
         self.on_write_error: Callable[[str], None] | None = None
-        self._step = 0
+        self._seq = 0  # events.jsonl's last sequence number
+        self._step = 0  # the recording's step: the seq of the last event that advanced it
         self._frame = 0
         self._closed = False
         self._recording_done = False  # run.rrd closed (finish_recording)
@@ -200,11 +202,14 @@ class RunRecorder:
         return self._now()
 
     # -- events -----------------------------------------------------------------------------
-    def event(self, kind: str, **fields: Any) -> dict[str, Any]:
-        """Append one event to events.jsonl (and a text line to the recording)."""
+    def event(self, kind: str, advance_step: bool = True, **fields: Any) -> dict[str, Any]:
+        """Append one event to events.jsonl; the recording's ``step`` becomes its ``seq`` unless
+        ``advance_step`` is False (a state's log message: the state's records keep one step)."""
         with self._lock:
-            self._step += 1
-            record = {"seq": self._step, "t_s": round(self._now(), 6), "utc": utc_now(), "kind": kind}
+            self._seq += 1
+            if advance_step:
+                self._step = self._seq
+            record = {"seq": self._seq, "t_s": round(self._now(), 6), "utc": utc_now(), "kind": kind}
             record.update({k: _jsonable(v) for k, v in fields.items()})
             if not self._closed:
                 self._append_line(json.dumps(record) + "\n")

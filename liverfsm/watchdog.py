@@ -6,6 +6,11 @@ samples it understands and returns a :class:`Trip` when its limit is crossed; th
 cancels the running state's token so the driver's next check raises, and the mission routes
 to its safe state. The engine knows no sample types: force, frame-stall and workspace monitors
 come with the drivers.
+
+Listeners (:meth:`Watchdogs.listen`: the recording's force telemetry, the transfers' peak
+force) hear every sample before any monitor, so they see the tick that trips; they return
+nothing and can never trip. They read the limits from the monitors (:meth:`Watchdogs.limit`)
+instead of keeping their own.
 """
 
 from __future__ import annotations
@@ -47,6 +52,10 @@ class Monitor(ABC):
     def check(self, sample: Any) -> Trip | None:
         """Return a Trip if ``sample`` crosses the limit; ignore samples of other kinds."""
 
+    def limits(self) -> dict[str, float]:
+        """The upper limits this monitor enforces, by quantity (``{"force_n": 35.0}``); none by default."""
+        return {}
+
 
 class Watchdogs:
     """The set of monitors of a run, bound to the cancel scope of whatever state runs.
@@ -67,9 +76,21 @@ class Watchdogs:
         self.trips: list[Trip] = []
         self._on_trip = on_trip
         self._lock = threading.Lock()
+        self._listeners: list[Callable[[Any], None]] = []
+
+    def listen(self, listener: Callable[[Any], None]) -> None:
+        """Hand every sample to ``listener`` before the monitors see it (its return value is ignored)."""
+        self._listeners.append(listener)
+
+    def limit(self, quantity: str) -> float | None:
+        """The lowest limit any monitor sets on ``quantity`` (the one that stops a motion), or None."""
+        found = [m.limits()[quantity] for m in self.monitors if quantity in m.limits()]
+        return min(found) if found else None
 
     def tick(self, sample: Any) -> Trip | None:
-        """Evaluate every monitor on one sample; return the first trip (after cancelling)."""
+        """Hand one sample to the listeners, then evaluate every monitor; return the first trip (after cancelling)."""
+        for listener in self._listeners:
+            listener(sample)
         for monitor in self.monitors:
             trip = monitor.check(sample)
             if trip is None:

@@ -63,14 +63,13 @@ import rerun as rr
 import SimpleITK as sitk
 
 from liverfsm.context import Context
-from liverfsm.drivers.base import RgbdFrame, Rig, RobotTick, UsFrame
+from liverfsm.drivers.base import FORCE_NORM_N, RgbdFrame, Rig, RobotTick, UsFrame
 from liverfsm.geometry import T_probe_from_image, apply
 from liverfsm.record import RunRecorder
 from liverfsm.states.recording_layout import (
     CAMERA, CT_HV_BEFORE_COLOR, CT_HV_COLOR, FORCE_COLOR, H_US_COLOR, LIMIT_COLOR, PATH_COLOR, TARGET_CLASSES, TARGET_KINDS, TCP_COLOR, US,
     body_region, legend_markdown, liver_blueprint, series_color,
 )
-from liverfsm.watchdog import Monitor, Trip
 
 JPEG_QUALITY = 85
 TELEMETRY_HZ = 50.0
@@ -143,8 +142,8 @@ def mask_points_mm(image: sitk.Image, limit: int = MAX_POINTS) -> np.ndarray:
     return np.asarray(image.GetOrigin(), dtype=float) + (idx * spacing) @ direction.T
 
 
-class Telemetry(Monitor):
-    """A monitor that never trips: it records the robot's ticks at ``rate_hz`` instead of 500 Hz.
+class Telemetry:
+    """A watchdog listener (it never trips): it records the robot's ticks at ``rate_hz`` instead of 500 Hz.
 
     Per tick it keeps the force norm's peak (the same norm the force watchdog checks); each
     period it keeps one sample (TCP, peak) and every ``flush_s`` it sends them as columns. A
@@ -153,7 +152,6 @@ class Telemetry(Monitor):
     """
 
     def __init__(self, recorder: RunRecorder, limit_n: float | None, rate_hz: float = TELEMETRY_HZ, flush_s: float = FLUSH_S) -> None:
-        super().__init__("telemetry", None)  # type: ignore[arg-type]
         self.recorder = recorder
         self.limit_n = limit_n
         self.period_s = 1.0 / rate_hz
@@ -171,7 +169,8 @@ class Telemetry(Monitor):
         self._marked = False
         self.R_base_from_probe = np.eye(3)  # the latest US frame's probe orientation (set by LiverRecording.us_frame)
 
-    def check(self, sample: Any) -> Trip | None:
+    def check(self, sample: Any) -> None:
+        """One watchdog sample (listened to: :meth:`liverfsm.watchdog.Watchdogs.listen`)."""
         if type(sample) is not RobotTick:
             return None
         f0, f1, f2 = sample.force_n.tolist()
@@ -231,15 +230,6 @@ class Telemetry(Monitor):
             r.log("world/robot/trajectory", rr.LineStrips3D([path], radii=0.4, colors=PATH_COLOR), t_s=t[-1])
 
 
-def force_limit_n(monitors: Sequence[Monitor]) -> float | None:
-    """The force watchdog's limit, from whichever monitor has a ``max_force_n`` param."""
-    for m in monitors:
-        limit = getattr(m.params, "max_force_n", None)
-        if limit is not None:
-            return float(limit)
-    return None
-
-
 class LiverRecording:
     """The liver mission's logger of one run (made once per run by :func:`liver_recording`)."""
 
@@ -256,7 +246,7 @@ class LiverRecording:
         r = recorder
         assert r is not None
         watchdogs = getattr(getattr(rig, "robot", None), "watchdogs", None)
-        self._force_limit_n = force_limit_n(watchdogs.monitors) if watchdogs is not None else None
+        self._force_limit_n = watchdogs.limit(FORCE_NORM_N) if watchdogs is not None else None
         r.send_blueprint(liver_blueprint(None, self._force_limit_n))
         r.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         r.log("world", rr.AnnotationContext(list(TARGET_CLASSES)), static=True)
@@ -272,7 +262,7 @@ class LiverRecording:
             r.log(f"plots/centralize/{name}", rr.SeriesLines(names="+/- tolerance (px)", colors=LIMIT_COLOR), static=True)
         if watchdogs is not None:
             self.telemetry = Telemetry(r, self._force_limit_n)
-            watchdogs.monitors.insert(0, self.telemetry)  # first: it sees the tick that trips
+            watchdogs.listen(self.telemetry.check)  # before the monitors: it sees the tick that trips
             r.on_close(self.telemetry.flush)
 
     # -- frames -----------------------------------------------------------------------------

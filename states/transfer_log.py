@@ -1,9 +1,9 @@
 """What the moves between points did, per state: summary.json's ``transfers`` section.
 
 The peak force is the zeroed force sensor's norm on every robot tick (the norm the force
-watchdog checks), read by a monitor that never trips (:class:`ForcePeak`, in the robot's
-watchdogs beside the safety monitors) between a transfer's start and end. The twin's truth
-plays no part: on hardware the numbers are the same kind.
+watchdog checks), read by a watchdog listener that never trips (:class:`ForcePeak`) between
+a transfer's start and end. The twin's truth plays no part: on hardware the numbers are the
+same kind.
 """
 
 from __future__ import annotations
@@ -17,7 +17,6 @@ from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import RobotTick
-from liverfsm.watchdog import Monitor, Trip
 
 
 class TransferStats(BaseModel):
@@ -40,25 +39,21 @@ class TransferSection(BaseModel):
     states: dict[str, TransferStats] = Field(default_factory=dict)
 
 
-class ForcePeak(Monitor):
-    """Never trips: the highest zeroed force norm of the robot's ticks since :meth:`reset`."""
-
-    description = "records the peak contact force of the moves between points"
+class ForcePeak:
+    """A watchdog listener (it never trips): the highest zeroed force norm of the robot's ticks since :meth:`reset`."""
 
     def __init__(self) -> None:
-        super().__init__("transfer_force_peak", None)  # type: ignore[arg-type]
         self.peak_n = 0.0
 
     def reset(self) -> None:
         self.peak_n = 0.0
 
-    def check(self, sample: Any) -> Trip | None:
+    def check(self, sample: Any) -> None:
         if type(sample) is RobotTick:
             f0, f1, f2 = sample.force_n.tolist()
             norm = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
             if norm > self.peak_n:
                 self.peak_n = norm
-        return None
 
 
 class TransferLog:
@@ -70,10 +65,8 @@ class TransferLog:
         watchdogs = getattr(getattr(ctx.resources, "robot", None), "watchdogs", None)
         self.monitor: ForcePeak | None = None
         if watchdogs is not None:
-            self.monitor = next((m for m in watchdogs.monitors if isinstance(m, ForcePeak)), None)
-            if self.monitor is None:
-                self.monitor = ForcePeak()
-                watchdogs.monitors.insert(0, self.monitor)  # first: it sees the tick that trips
+            self.monitor = ForcePeak()
+            watchdogs.listen(self.monitor.check)  # before the monitors: it sees the tick that trips
         if self.recorder is not None:
             self.recorder.on_close(self.write)
 

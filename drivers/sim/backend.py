@@ -331,6 +331,10 @@ class SimRig(Rig):
 
     on_state = set_active_state
 
+    def settings_used(self) -> dict[str, Any]:
+        """The seed and profile this twin was built with (the command line's, else the mission's or the defaults)."""
+        return {"seed": self.settings.seed, "profile": self.settings.profile} if self.settings is not None else {}
+
     def default_inputs(self) -> dict[str, Any]:
         """The phantom's CT, HV annotation and default targets, for missions that name none."""
         phantom = self.world.phantom
