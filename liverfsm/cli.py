@@ -23,7 +23,7 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from liverfsm.backend import RunOptions
-from liverfsm.engine import EXIT_BAD_INPUT, EXIT_FAILURE, Engine, one_line
+from liverfsm.engine import EXIT_BAD_INPUT, EXIT_FAILURE, Engine, RunResult, one_line
 from liverfsm.events import ConsoleSink
 from liverfsm.files import FileProblem, read_regular_text
 from liverfsm.record import RunDirError, lock_run_dir
@@ -115,12 +115,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         options=options,
         autonomy=args.autonomy,
     )
-    try:
-        (run_dir / "mission.yaml").write_text(yaml.safe_dump(mission.document.data, sort_keys=False))
-        (run_dir / "run.json").write_text(info.model_dump_json(indent=1))
-    except OSError as exc:
+    if not _write_run_files(run_dir, mission, info):
         lock.close()
-        return _bad(f"--out {run_dir}: cannot write the run directory: {exc.strerror or exc}")
+        return EXIT_BAD_INPUT
     if resume is not None:
         _say_resuming(resume)
     viewer = None if args.viewer in (None, "none") else args.viewer
@@ -141,11 +138,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         lock.close()
     if result.exit_code == EXIT_BAD_INPUT and result.reason:
         return _bad(result.reason)
-    if args.quiet:
-        reason = f" ({result.reason})" if result.reason else ""
-        _say(f"{result.outcome}: final state {result.final_state}{reason}; see {run_dir}/summary.json")
-    else:
-        _say_summary(run_dir)
+    _say_result(result, run_dir, args.quiet)
     return result.exit_code
 
 
@@ -188,6 +181,17 @@ def _run_problem(args: argparse.Namespace, mission: LoadedMission, mission_path:
     return None
 
 
+def _write_run_files(run_dir: Path, mission: LoadedMission, info: RunInfo) -> bool:
+    """mission.yaml (the effective mission) and run.json (how to resume); False (said why) if they cannot be written."""
+    try:
+        (run_dir / "mission.yaml").write_text(yaml.safe_dump(mission.document.data, sort_keys=False))
+        (run_dir / "run.json").write_text(info.model_dump_json(indent=1))
+    except OSError as exc:
+        _bad(f"--out {run_dir}: cannot write the run directory: {exc.strerror or exc}")
+        return False
+    return True
+
+
 def _say_resuming(resume: Path) -> None:
     try:  # the engine checks the checkpoint (exit 2 if it is not this mission's); this only tells the user
         state = json.loads(read_regular_text(resume / "checkpoint" / "state.json"))
@@ -196,8 +200,12 @@ def _say_resuming(resume: Path) -> None:
         pass
 
 
-def _say_summary(run_dir: Path) -> None:
-    """The summary ``liverfsm review`` prints (a closed stdout is not the run's failure)."""
+def _say_result(result: RunResult, run_dir: Path, quiet: bool) -> None:
+    """How the run ended: the summary ``liverfsm review`` prints, or with ``--quiet`` one line."""
+    if quiet:
+        reason = f" ({result.reason})" if result.reason else ""
+        _say(f"{result.outcome}: final state {result.final_state}{reason}; see {run_dir}/summary.json")
+        return
     text = io.StringIO()
     try:
         print_summary(run_dir, text)

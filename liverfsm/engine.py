@@ -129,23 +129,28 @@ class Engine:
         self._routed_to_safe: str | None = None  # "State: outcome" that sent a run to its safe state
         self._input_keys: set[str] = set()
         self._model = _Model()
-        self.machine = Machine(
+        self.machine = self._machine()
+        # what a run holds once its backend is open (run() sets them)
+        self._resources: Resources
+        self._ctx: Context
+        self._runner: StateRunner
+
+    def _machine(self) -> Machine:
+        """The state machine of the routing table: ``on_<trigger>`` per route, the transition
+        event recorded by the ``after`` callback (not on retries: they have their own event)."""
+        return Machine(
             model=self._model,
-            states=list(mission.states),
+            states=list(self.mission.states),
             transitions=[
                 {"trigger": f"on_{r.trigger}", "source": r.source, "dest": r.dest, "after": None if r.trigger == RETRY else self._moved}
-                for r in mission.routes()
+                for r in self.mission.routes()
             ],
-            initial=mission.model.initial,
+            initial=self.mission.model.initial,
             queued=True,
             auto_transitions=False,
             ignore_invalid_triggers=False,
             send_event=True,
         )
-        # what a run holds once its backend is open (run() sets them)
-        self._resources: Resources
-        self._ctx: Context
-        self._runner: StateRunner
 
     def _emit(self, kind: str, text: str | None = None, level: str = "INFO", **fields: Any) -> None:
         self.events.emit(Event(kind, fields, text, level, self.recorder.now()))

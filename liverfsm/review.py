@@ -1,8 +1,8 @@
 """``liverfsm review RUN_DIR``: what a run did, then its recording in the viewer.
 
-Prints the summary a person wants before opening the recording (outcome, each state's
-outcome, attempts and durations, watchdog trips, the domain's sections such as targets and
-registration), then opens run.rrd in the rerun viewer where a display is available, or
+Prints the summary a person wants before opening the recording (outcome, the seed and
+profile the backend used, each state's outcome, attempts and durations, watchdog trips, the
+domain's sections such as targets and registration), then opens run.rrd in the rerun viewer where a display is available, or
 prints the command that opens it. Reads only the run directory's files: domain-free.
 """
 
@@ -64,14 +64,17 @@ def _table(rows: Sequence[Mapping[str, Any]], out: TextIO, indent: str = "  ") -
         print(indent + "  ".join(v.ljust(w) for v, w in zip(c, widths)), file=out)
 
 
-def print_summary(run_dir: Path, out: TextIO = sys.stdout) -> Summary:
+def print_summary(run_dir: Path, out: TextIO | None = None) -> Summary:
+    """The run's summary as text on ``out`` (stdout by default); ``liverfsm run`` ends with it too."""
+    out = out if out is not None else sys.stdout
     s = load_summary(run_dir)
     print(f"run {run_dir}: {s.mission}  outcome {s.outcome}  exit {s.exit_code}  final state {s.final_state}", file=out)
     if s.reason:
         print(f"  reason: {s.reason}", file=out)
     wall = f"{s.wall_s:.1f} s" if s.wall_s is not None else "?"
     mission_t = f"{s.mission_time_s:.1f} s" if s.mission_time_s is not None else "?"
-    print(f"  backend {s.backend}  seed {s.seed}  profile {s.profile}  mission time {mission_t}  wall {wall}", file=out)
+    settings = "".join(f"  {name} {value}" for name, value in (("seed", s.seed), ("profile", s.profile)) if value is not None)
+    print(f"  backend {s.backend}{settings}  mission time {mission_t}  wall {wall}", file=out)
     print(f"states ({len(s.states)}):", file=out)
     width = max([len(r.name) for r in s.states] + [5])
     for r in s.states:
@@ -117,7 +120,8 @@ def viewer_command(rrd: Path) -> list[str]:
     return [exe, str(rrd)]
 
 
-def review(run_dir: Path, open_viewer: bool = True, out: TextIO = sys.stdout) -> int:
+def review(run_dir: Path, open_viewer: bool = True, out: TextIO | None = None) -> int:
+    out = out if out is not None else sys.stdout
     print_summary(run_dir, out)
     rrd = Path(run_dir) / "run.rrd"
     if not rrd.exists():
