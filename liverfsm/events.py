@@ -89,10 +89,14 @@ class ConsoleSink:
     def __init__(self, write: Callable[[str], None]) -> None:
         self.write = write
         self._lock = threading.Lock()
+        self._broken = False
 
     def emit(self, event: Event) -> None:
-        if event.text is None or event.level == "DEBUG":
+        if event.text is None or event.level == "DEBUG" or self._broken:
             return
         mark = "" if event.level == "INFO" else f"{event.level} "
         with self._lock:
-            self.write(f"{event.t_s:9.3f} s  {mark}{event.text}")
+            try:
+                self.write(f"{event.t_s:9.3f} s  {mark}{event.text}")
+            except (OSError, ValueError):  # the terminal went away (EIO, a closed stream): the run goes on
+                self._broken = True
