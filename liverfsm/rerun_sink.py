@@ -26,6 +26,8 @@ class RerunSink:
 
     def emit(self, event: Event) -> None:
         r, f = self.recorder, event.fields
+        if not r.recording:  # --no-record, or after the recording closed
+            return
         if event.kind == "run_started":
             r.log("mission/graph", graph_edges(self.mission), static=True)
             r.log("mission/graph", graph_nodes(self.mission))
