@@ -112,8 +112,7 @@ class Engine:
         self.summary = Summary(
             mission=mission.name,
             backend=mission.model.drivers.backend,
-            seed=self.options.seed,
-            profile=self.options.profile,
+            backend_options=self.options.backend,
             resumed_from=str(resume_from) if resume_from else None,
         )
         self.recorder = RunRecorder(self.run_dir, self.summary, record=record, viewer=viewer)
@@ -191,12 +190,12 @@ class Engine:
             self.recorder.close()
 
     def _record_settings_used(self, resources: Resources) -> None:
-        """summary.json's seed and profile as the backend resolved them (the sim's defaults when
-        the command line gave none); resources may be duck-typed, so the hook is optional."""
+        """summary.json's backend options with the values the backend resolved (the sim's seed and
+        profile also when the command line gave none); resources may be duck-typed: optional hook."""
         used = getattr(resources, "settings_used", None)
         settings = used() if callable(used) else {}
-        self.summary.seed = settings.get("seed", self.summary.seed)
-        self.summary.profile = settings.get("profile", self.summary.profile)
+        if settings:
+            self.summary.backend_options = {**self.summary.backend_options, **settings}
 
     # -- setup ------------------------------------------------------------------------------
     def _prepare(self) -> str:

@@ -124,11 +124,11 @@ def test_the_summary_has_the_seed_and_profile_the_backend_used(tmp_path: Path, c
     path = write_mission(tmp_path, BODY, header=header)
     run_in_process(path, tmp_path / "run", record=False)
     summary = read_summary(tmp_path / "run")
-    assert (summary["seed"], summary["profile"]) == (11, "toy_profile")
+    assert summary["backend_options"] == {"seed": 11, "profile": "toy_profile"}
     assert main(["review", str(tmp_path / "run"), "--no-viewer"]) == 0
     assert "seed 11  profile toy_profile" in capsys.readouterr().out
     run_in_process(write_mission(tmp_path, BODY, name="plain.yaml"), tmp_path / "plain", record=False)
-    assert (read_summary(tmp_path / "plain")["seed"], read_summary(tmp_path / "plain")["profile"]) == (None, None)  # a backend without any
+    assert read_summary(tmp_path / "plain")["backend_options"] == {}  # a backend without any
     assert main(["review", str(tmp_path / "plain"), "--no-viewer"]) == 0
     assert "  seed " not in capsys.readouterr().out
 
