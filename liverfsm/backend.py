@@ -91,6 +91,11 @@ class Resources:
     def tap_frames(self, listener: Callable[[Any], None]) -> None:
         """Hand every probe frame to ``listener`` too (the run's observers); nothing without a probe."""
 
+    def settings_used(self) -> dict[str, Any]:
+        """Options as the backend resolved them, defaults included (the sim: ``seed``, ``profile``),
+        recorded in summary.json's ``backend_options`` and shown by ``liverfsm review``; empty if none."""
+        return {}
+
     def close(self) -> None:
         """Release drivers; called once, also after an abort."""
 

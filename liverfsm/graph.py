@@ -52,8 +52,8 @@ def to_mermaid(mission: LoadedMission) -> str:
         if name == safe:
             bits.append("SAFE STATE")
         lines.append(f"    {name} : {' / '.join(bits).replace(':', '=')}")
-    aborts = sorted({src for src, trig, _ in mission.transitions() if trig == "abort"})
-    for src, trig, dest in mission.transitions():
+    aborts = sorted({src for src, trig, _ in mission.routes() if trig == "abort"})
+    for src, trig, dest in mission.routes():
         if trig == "abort":
             continue
         lines.append(f"    {src} --> {dest} : {_edge_label(mission, src, trig).replace(':', '=')}")
@@ -85,7 +85,7 @@ def to_dot(mission: LoadedMission) -> str:
         if spec.approve:
             attrs.append("peripheries=2")
         lines.append(f'  "{name}" [{", ".join(attrs)}];')
-    for src, trig, dest in mission.transitions():
+    for src, trig, dest in mission.routes():
         label = _edge_label(mission, src, trig).replace('"', "'")
         style = ', style=dashed, color=orange' if trig == "abort" else (', style=dotted' if trig in ("retry", "exhausted") else "")
         lines.append(f'  "{src}" -> "{dest}" [label="{label}"{style}];')
@@ -98,7 +98,7 @@ def graph_layout(mission: LoadedMission) -> dict[str, tuple[float, float]]:
     routes, the safe state and what follows it on a row below (they are reached from anywhere)."""
     safe = mission.model.safe_state
     routes: dict[str, list[str]] = {name: [] for name in mission.states}
-    for src, trig, dest in mission.transitions():
+    for src, trig, dest in mission.routes():
         if trig != "abort" and dest != safe and src != dest:
             routes[src].append(dest)
     depth = {mission.model.initial: 0}
@@ -135,7 +135,7 @@ def graph_layout(mission: LoadedMission) -> dict[str, tuple[float, float]]:
 def _routes(mission: LoadedMission) -> dict[tuple[str, str], list[str]]:
     """The drawn edges (source, dest) and the outcomes that take each, in declaration order (no self-loops)."""
     routes: dict[tuple[str, str], list[str]] = {}
-    for src, trigger, dest in mission.transitions():
+    for src, trigger, dest in mission.routes():
         if src != dest:
             triggers = routes.setdefault((src, dest), [])
             if trigger not in triggers:
@@ -157,7 +157,7 @@ def graph_nodes(mission: LoadedMission, current: str | None = None) -> rr.GraphN
     itself (a self-loop is not drawn)."""
     layout = graph_layout(mission)
     names = list(mission.states)
-    retrying = {src for src, trigger, dest in mission.transitions() if src == dest and trigger == "retry"}
+    retrying = {src for src, trigger, dest in mission.routes() if src == dest and trigger == "retry"}
     colors = []
     for name in names:
         spec = mission.states[name].spec

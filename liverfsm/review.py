@@ -69,7 +69,9 @@ def _options(options: Mapping[str, Any]) -> str:
     return "".join(f"{k} {','.join(map(str, v)) if isinstance(v, list) else v}  " for k, v in options.items())
 
 
-def print_summary(run_dir: Path, out: TextIO = sys.stdout) -> Summary:
+def print_summary(run_dir: Path, out: TextIO | None = None) -> Summary:
+    """The run's summary as text on ``out`` (stdout by default); ``liverfsm run`` ends with it too."""
+    out = out if out is not None else sys.stdout
     s = load_summary(run_dir)
     print(f"run {run_dir}: {s.mission}  outcome {s.outcome}  exit {s.exit_code}  final state {s.final_state}", file=out)
     if s.reason:
@@ -122,7 +124,8 @@ def viewer_command(rrd: Path) -> list[str]:
     return [exe, str(rrd)]
 
 
-def review(run_dir: Path, open_viewer: bool = True, out: TextIO = sys.stdout) -> int:
+def review(run_dir: Path, open_viewer: bool = True, out: TextIO | None = None) -> int:
+    out = out if out is not None else sys.stdout
     print_summary(run_dir, out)
     rrd = Path(run_dir) / "run.rrd"
     if not rrd.exists():
