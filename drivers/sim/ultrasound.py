@@ -139,6 +139,10 @@ class UltrasoundParams(BaseModel):
 def ultrasound_params_for(profile: str) -> UltrasoundParams:
     """``ideal`` (clean, little compression), ``bench`` (like the paper's bench), ``bench_cl``, ``hard``.
 
+    ``bench_linear`` is ``bench``'s appearance through a linear probe with a thin image plane
+    (an ultrasound appearance only, for training data and the held-out sets that must keep
+    the linear geometry whatever ``bench`` images with).
+
     ``bench_cl`` is ``bench`` imaged with the paper's convex probe and every artefact of
     :data:`VSCAN_AIR_CL` (the fan, the elevation slab, side-lobe clutter, coupling loss,
     out-of-plane speckle decorrelation); ``hard`` adds them to its harder appearance.
@@ -153,7 +157,7 @@ def ultrasound_params_for(profile: str) -> UltrasoundParams:
             dynamic_range_db=60.0,
             deformation=DeformationParams(surface_mm_per_n=0.05),
         )
-    if profile in ("bench", "bench_cl"):
+    if profile in ("bench", "bench_cl", "bench_linear"):
         probe = VSCAN_AIR_CL if profile == "bench_cl" else {k: VSCAN_AIR_CL[k] for k in _TOLERATED_BY_SHIPPED_UNETS}
         return UltrasoundParams(
             **probe,
@@ -181,7 +185,7 @@ def ultrasound_params_for(profile: str) -> UltrasoundParams:
             psf_jitter=0.25,
             deformation=DeformationParams(surface_mm_per_n=0.35, depth_decay_mm=24.0),
         )
-    raise ValueError(f"unknown ultrasound profile {profile!r} (ideal, bench, bench_cl, hard)")
+    raise ValueError(f"unknown ultrasound profile {profile!r} (ideal, bench, bench_cl, bench_linear, hard)")
 
 
 VSCAN_AIR_CL: dict[str, object] = dict(

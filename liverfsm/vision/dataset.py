@@ -65,12 +65,15 @@ def default_training_params() -> CollectParams:
 
     A coarser grid than the paper's 50 x 50 at 2 mm, over eight phantoms instead of one:
     neighbouring 2 mm nodes give near-duplicate frames, and what the models must survive is
-    an unseen patient. Seeds 0-6 train, seed 7 validates; ``bench`` and ``hard`` appearance;
-    two placements (the second yawed 3.4 degrees and offset by half a node).
+    an unseen patient. Seeds 0-6 train, seed 7 validates; two placements (the second yawed
+    3.4 degrees and offset by half a node). Appearance and geometry across profiles (issue 14):
+    ``bench_linear`` (a linear probe's thin plane), ``bench_cl`` (the paper's convex probe:
+    fan, elevation slab, side lobes, coupling loss) and ``hard`` (the fan with a harsher
+    appearance); training's scanner randomisation varies the rest (``scanner_augment``).
     """
     return CollectParams(
         seeds=list(range(8)),
-        profiles=["bench", "hard"],
+        profiles=["bench_linear", "bench_cl", "hard"],
         grid=(14, 14),
         spacing_mm=(7.0, 7.0),
         placements=[Placement(), Placement(dx_mm=3.5, dy_mm=3.5, yaw_rad=-0.06)],
@@ -78,11 +81,11 @@ def default_training_params() -> CollectParams:
     )
 
 
-def default_heldout_params() -> CollectParams:
-    """The held-out evaluation set: unseen phantoms and placements at the ``bench`` profile."""
+def default_heldout_params(profile: str = "bench") -> CollectParams:
+    """The held-out evaluation set: unseen phantoms and placements at one ultrasound profile."""
     return CollectParams(
         seeds=[100, 101, 102],
-        profiles=["bench"],
+        profiles=[profile],
         grid=(20, 20),
         spacing_mm=(5.0, 5.0),
         placements=[Placement(dx_mm=2.5, dy_mm=-2.5, yaw_rad=0.07), Placement(dx_mm=-1.5, dy_mm=3.5, yaw_rad=-0.05)],
@@ -91,11 +94,11 @@ def default_heldout_params() -> CollectParams:
     )
 
 
-def acquisition_heldout_params() -> CollectParams:
+def acquisition_heldout_params(profile: str = "bench") -> CollectParams:
     """The paper's segmentation test set: Acquire-like sweeps (61 frames, 1 mm apart along x) over the confluence."""
     return CollectParams(
         seeds=[100, 101, 102],
-        profiles=["bench"],
+        profiles=[profile],
         grid=(61, 1),
         spacing_mm=(1.0, 1.0),
         placements=[Placement(dy_mm=0.0), Placement(dx_mm=3.0, dy_mm=8.0, yaw_rad=0.05), Placement(dy_mm=-8.0, yaw_rad=-0.05)],
@@ -163,6 +166,7 @@ class Frames(BaseModel):
     branch: np.ndarray  # (n, rows, cols) bool
     portal: np.ndarray  # (n, rows, cols) bool
     seeds: np.ndarray  # (n,) int
+    fov: np.ndarray  # (n, rows, cols) bool: inside the probe's field of view (a convex probe's fan)
 
 
 def grid_positions_xy(center_xy: np.ndarray, grid: tuple[int, int], spacing_mm: tuple[float, float], yaw_rad: float) -> np.ndarray:
@@ -369,15 +373,18 @@ def load_frames(
     ``min_confidence``.
     """
     manifest = read_manifest(dataset_dir)
-    imgs, fulls, brs, portals, sds = [], [], [], [], []
+    imgs, fulls, brs, portals, sds, fovs = [], [], [], [], [], []
     for shard in manifest.shards:
         if seeds is not None and shard.seed not in seeds or shard.n_frames == 0 or shard.labels == "none":
             continue
         if placements is not None and shard.placement not in placements:
             continue
+        shape = (manifest.frame_rows, manifest.frame_cols)
+        fov = twin_fov_mask(shard.profile, shape, manifest.pixel_spacing_mm) if manifest.origin == "twin" else np.ones(shape, bool)
         with np.load(Path(dataset_dir) / shard.file) as z:
             full, branch, portal = shard_masks(z, hv_labels)
             conf = z["confidence"] if "confidence" in z else np.ones(len(full))
+            fov_small = resize_mask(fov, rows, cols)
             for image, f, br, pv, c in zip(z["images"], full, branch, portal, conf):
                 if shard.labels == "auto" and not c >= min_confidence:
                     continue
@@ -386,6 +393,7 @@ def load_frames(
                 brs.append(resize_mask(br, rows, cols))
                 portals.append(resize_mask(pv, rows, cols))
                 sds.append(shard.seed)
+                fovs.append(fov_small)
     if not imgs:
         raise ValueError(f"no frames for seeds {seeds} in {dataset_dir}")
     return Frames(
@@ -394,5 +402,13 @@ def load_frames(
         branch=np.stack(brs),
         portal=np.stack(portals),
         seeds=np.asarray(sds),
+        fov=np.stack(fovs),
     )
 
+
+def twin_fov_mask(profile: str, shape: tuple[int, int], spacing_mm: tuple[float, float]) -> np.ndarray:
+    """The pixels inside a twin profile's field of view (a convex probe's fan; a linear probe's whole frame)."""
+    from liverfsm.drivers.sim.ultrasound import ultrasound_params_for
+    from liverfsm.fan import frame_mask
+
+    return frame_mask(ultrasound_params_for(profile).fan, shape, spacing_mm)

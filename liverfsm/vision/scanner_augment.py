@@ -17,7 +17,13 @@ Per sample, on the frame at the network's input size, in this order:
    curve (``gamma``) and electronic noise (``noise_grey``);
 7. with probability ``fan_p``, a convex array's fan (apex radius, half angle drawn) with a soft
    edge, and with ``contact_edge_p`` one side fading out (partial contact); labels outside the
-   fan are dropped, as an annotator could not draw them.
+   fan are dropped, as an annotator could not draw them;
+8. outside the frame's own field of view (``fov``: the twin's fan on a convex profile's frames)
+   the display stays black, as a scanner's does: no clutter floor, gain or noise there.
+
+Geometry varies across the training data's profiles as well (a linear thin plane, the convex
+probe's fan with its elevation slab: ``default_training_params``), so the fan of step 7 is a
+second geometry, on linear and convex frames alike.
 
 Ranges: the issue's (floor -8 to -30 dB, gain +-10 dB, dynamic range 40-70 dB) and the C5-2v
 geometry (radius 49.6 mm, half angle 37 deg). Frames from the cross-simulator benchmark
@@ -80,8 +86,13 @@ def fan_weight(shape: tuple[int, int], radius_px: float, half_angle_rad: float, 
     return (1.0 / (1.0 + np.exp(-lateral / max(edge_px, 1e-3)))).astype(np.float32)
 
 
-def scanner_augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: ScannerAugmentParams) -> tuple[np.ndarray, np.ndarray]:
-    """One randomised (image uint8, mask bool) pair; the mask loses what falls outside a fan."""
+def scanner_augment(
+    image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: ScannerAugmentParams, fov: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """One randomised (image uint8, mask bool) pair; the mask loses what falls outside a fan.
+
+    ``fov``: the frame's field of view (bool, the image's shape; None: all of it), kept black outside.
+    """
     if rng.random() >= p.p:
         return image, mask
     rows, cols = image.shape
@@ -113,4 +124,6 @@ def scanner_augment(image: np.ndarray, mask: np.ndarray, rng: np.random.Generato
             w = w * fade
         grey = grey * w
         out_mask = mask & (w > 0.5)
+    if fov is not None:
+        grey = np.where(fov, grey, 0.0)
     return np.clip(grey, 0, 255).astype(np.uint8), out_mask

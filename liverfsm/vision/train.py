@@ -87,10 +87,12 @@ class TrainResult(BaseModel):
     step_losses: list[float] = Field(description="training loss of every optimiser step, in order")
 
 
-def augment_sample(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: AugmentParams) -> tuple[np.ndarray, np.ndarray]:
-    """One augmented (image float32 in [0, ~1.5], mask bool) pair at the network's input size."""
+def augment_sample(
+    image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: AugmentParams, fov: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """One augmented (image float32 in [0, ~1.5], mask bool) pair at the network's input size (``fov``: the probe's field of view)."""
     if p.scanner is not None:
-        image, mask = scanner_augment(image, mask, rng, p.scanner)
+        image, mask = scanner_augment(image, mask, rng, p.scanner, fov)
     img = image.astype(np.float32) / 255.0
     m = mask.astype(np.float32)
     rows, cols = img.shape
@@ -113,12 +115,14 @@ def augment_sample(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     return np.clip(img, 0.0, 2.0).astype(np.float32), m >= 0.5
 
 
-def _batch_tensors(images: np.ndarray, masks: np.ndarray, idx: np.ndarray, rng: np.random.Generator | None, p: AugmentParams) -> tuple[torch.Tensor, torch.Tensor]:
+def _batch_tensors(
+    images: np.ndarray, masks: np.ndarray, idx: np.ndarray, rng: np.random.Generator | None, p: AugmentParams, fov: np.ndarray | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     if rng is None:
         x = images[idx].astype(np.float32) / 255.0
         y = masks[idx]
     else:
-        pairs = [augment_sample(images[i], masks[i], rng, p) for i in idx]
+        pairs = [augment_sample(images[i], masks[i], rng, p, None if fov is None else fov[i]) for i in idx]
         x = np.stack([a for a, _ in pairs])
         y = np.stack([b for _, b in pairs])
     return torch.from_numpy(np.ascontiguousarray(x))[:, None], torch.from_numpy(np.ascontiguousarray(y)).long()
@@ -228,6 +232,7 @@ def train(
             branch=np.concatenate([frames_train.branch, twin_train.branch]),
             portal=np.concatenate([frames_train.portal, twin_train.portal]),
             seeds=np.concatenate([frames_train.seeds, twin_train.seeds]),
+            fov=np.concatenate([frames_train.fov, twin_train.fov]),
         )
         y_train = frames_train.full if model == "full" else frames_train.branch
         split += f"; twin frames mixed in: {len(y_train) - n_own} from {p.twin_data} at a {p.twin_share:.0%} share of each epoch's draws"
@@ -262,7 +267,7 @@ def train(
         losses = []
         for b in range(steps_per_epoch):
             idx = order[b * p.batch_size : (b + 1) * p.batch_size]
-            x, y = _batch_tensors(frames_train.images, y_train, idx, rng, p.augment)
+            x, y = _batch_tensors(frames_train.images, y_train, idx, rng, p.augment, frames_train.fov)
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(net(x), y, p.dice_loss_weight)
             loss.backward()

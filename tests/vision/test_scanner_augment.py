@@ -69,3 +69,19 @@ def test_fan_drops_labels_outside_and_training_draws_are_reproducible() -> None:
     b = augment_sample(img, lumen, np.random.default_rng(9), p)
     assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1])
     assert a[0].shape == img.shape and a[1].dtype == bool
+
+
+def test_outside_the_probes_field_of_view_stays_black() -> None:
+    """A convex profile's frame is black outside its fan: no clutter floor, gain or noise lands there."""
+    from liverfsm.vision.dataset import resize_mask, twin_fov_mask
+
+    img, lumen = twin_like_frame(np.random.default_rng(6))
+    fov = resize_mask(twin_fov_mask("bench_cl", (300, 160), (0.5, 0.5)), 128, 64)
+    assert 0.9 < fov.mean() < 0.99 and not fov[0, 0] and fov[-1, 32]  # the fan (the frame crops it to its middle: the top corners are outside)
+    assert twin_fov_mask("bench_linear", (300, 160), (0.5, 0.5)).all()
+    framed = np.where(fov, img, 0).astype(np.uint8)
+    loud = fixed(gain_db=(10.0, 10.0), floor_db=(-8.0, -8.0), noise_grey=(6.0, 6.0))
+    out, _ = scanner_augment(framed, lumen & fov, np.random.default_rng(7), loud, fov)
+    assert out[~fov].max() == 0 and np.median(out[fov & ~lumen]) > 100
+    leaky, _ = scanner_augment(framed, lumen & fov, np.random.default_rng(7), loud)
+    assert np.median(leaky[~fov]) > 50  # without the field of view the floor fills the corners
