@@ -4,11 +4,12 @@ Speed: .venv/bin/python benchmarks/segment.py [--repeats N]
   median and p90 ms per frame, batch 1 and 16, torch threads 1 and 2; issue 4 asks a median of
   at most 10 ms per frame at the default input size. Frames are random at the default
   300 x 160 size (the speed does not depend on content).
-Quality: .venv/bin/python benchmarks/segment.py --quality [--out logs/seg/heldout.json]
-  collects the held-out sets if missing (unseen phantoms and placements, ``bench`` profile:
+Quality: .venv/bin/python benchmarks/segment.py --quality [--profile P] [--weights DIR] [--out logs/seg/heldout.json]
+  collects the held-out sets if missing (unseen phantoms and placements, ``--profile``'s
+  appearance, default ``bench``; under ``--data``/<profile> for other profiles:
   a grid sweep, and Acquire-like 61-frame sweeps over the confluence, the paper's test set),
   then prints pooled and per-frame precision/recall/Dice and the portal-vein false-positive
-  fraction for the shipped U-Nets and the classical baseline.
+  fraction for the shipped U-Nets (or those in ``--weights``) and the classical baseline.
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ def time_per_frame(seg: Segmenter, frames: np.ndarray, repeats: int, post_lcc: b
     return float(np.median(per_frame)), float(np.percentile(per_frame, 90))
 
 
-def quality(data_root: Path, out_json: Path | None) -> None:
+def quality(data_root: Path, out_json: Path | None, profile: str = "bench", weights_dir: Path | None = None, sets_wanted: tuple[str, ...] = ("grid", "acquire")) -> None:
     from liverfsm.vision.dataset import (
         MANIFEST_NAME,
         acquisition_heldout_params,
@@ -49,10 +50,13 @@ def quality(data_root: Path, out_json: Path | None) -> None:
 
     torch.set_num_threads(2)
     sys.stdout.reconfigure(line_buffering=True)  # type: ignore[attr-defined]  # progress on a pipe
-    sets = {"grid": default_heldout_params(), "acquire": acquisition_heldout_params()}
+    sets = {"grid": default_heldout_params(profile), "acquire": acquisition_heldout_params(profile)}
+    root = data_root if profile == "bench" else data_root / profile
     reports: list[EvalReport] = []
     for set_name, params in sets.items():
-        d = data_root / set_name
+        if set_name not in sets_wanted:
+            continue
+        d = root / set_name
         if not (d / MANIFEST_NAME).is_file():
             collect(d, params)
         man = read_manifest(d)
@@ -61,7 +65,9 @@ def quality(data_root: Path, out_json: Path | None) -> None:
         print(f"{'model':<7}{'segmenter':<16}{'lcc':>4}{'P':>7}{'R':>7}{'Dice':>7}  {'mean P':>7}{'mean R':>7}{'mean D':>7}{'portal FP':>10}")
         for model in ("full", "branch"):
             cands: list[tuple[str, Segmenter]] = [("classical", ClassicalSegmenter(largest_only=model == "branch"))]
-            if package_weights_exist(model):
+            if weights_dir is not None:
+                cands.insert(0, (f"unet-{model}", UNetSegmenter.from_files(weights_dir / f"{model}.pt", weights_dir / f"{model}.json")))
+            elif package_weights_exist(model):
                 cands.insert(0, (f"unet-{model}", UNetSegmenter.from_package(model)))
             for name, seg in cands:
                 for r in evaluate(seg, d, model, name):
@@ -84,9 +90,12 @@ def main() -> None:
     ap.add_argument("--quality", action="store_true", help="held-out quality instead of speed")
     ap.add_argument("--data", type=Path, default=Path("data/segmentation-heldout"))
     ap.add_argument("--out", type=Path, default=None, help="JSON file for the quality reports")
+    ap.add_argument("--profile", default="bench", help="quality: the held-out frames' ultrasound profile (bench, bench_cl, bench_linear, hard)")
+    ap.add_argument("--weights", type=Path, default=None, help="quality: the U-Nets in this folder (full/branch .pt + .json) instead of the package's")
+    ap.add_argument("--sets", default="grid,acquire", help="quality: which held-out sets (grid, acquire)")
     args = ap.parse_args()
     if args.quality:
-        quality(args.data, args.out)
+        quality(args.data, args.out, args.profile, args.weights, tuple(args.sets.split(",")))
         return
     rng = np.random.default_rng(0)
     segmenters: dict[str, Segmenter] = {"classical": ClassicalSegmenter()}

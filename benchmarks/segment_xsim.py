@@ -52,7 +52,8 @@ def twin_plane(seed: int, force: float, yaw: float, offset_mm: tuple[float, floa
     if seed not in phantoms:
         phantoms[seed] = make_phantom(seed)
     ph = phantoms[seed]
-    sim = UltrasoundSim(ph, ultrasound_params_for("bench"), seed=seed)  # type: ignore[arg-type]
+    # the cached frames' planes: the linear thin plane, whatever probe ``bench`` images with
+    sim = UltrasoundSim(ph, ultrasound_params_for("bench_linear"), seed=seed)  # type: ignore[arg-type]
     c = np.asarray(ph.confluence_mm, float)  # type: ignore[attr-defined]
     T = probe_pose_on_surface(ph, c[0] + offset_mm[0], c[1] + offset_mm[1], yaw)
     stages = sim.render_stages(T, force)
@@ -97,9 +98,18 @@ def _pooled(pred: list[np.ndarray], truth: list[np.ndarray]) -> dict[str, float]
     return {"dice": round(m.dice, 3), "precision": round(m.precision, 3), "recall": round(m.recall, 3)}
 
 
-def score(out_json: Path | None) -> dict[str, object]:
+def unet(model: str, weights_dir: Path | None) -> object:
+    """The package's U-Net, or the one in ``weights_dir`` (``<model>.pt`` + ``.json``, e.g. earlier weights)."""
+    from liverfsm.vision.segment import UNetSegmenter
+
+    if weights_dir is None:
+        return UNetSegmenter.from_package(model)  # type: ignore[arg-type]
+    return UNetSegmenter.from_files(weights_dir / f"{model}.pt", weights_dir / f"{model}.json")
+
+
+def score(out_json: Path | None, weights_dir: Path | None = None) -> dict[str, object]:
     from liverfsm.drivers.sim.phantom import Tissue
-    from liverfsm.vision.segment import ClassicalSegmenter, UNetSegmenter, largest_component
+    from liverfsm.vision.segment import ClassicalSegmenter, largest_component
 
     files = sorted(CACHE.glob("frame*.npz"))
     if not files:
@@ -107,8 +117,8 @@ def score(out_json: Path | None) -> dict[str, object]:
     phantoms: dict[int, object] = {}
     frames = [load_frame(f, phantoms) for f in files]
     models = {
-        "full": (UNetSegmenter.from_package("full"), "full", False),
-        "branch": (UNetSegmenter.from_package("branch"), "branch", True),  # largest component, as HVSearch uses it
+        "full": (unet("full", weights_dir), "full", False),
+        "branch": (unet("branch", weights_dir), "branch", True),  # largest component, as HVSearch uses it
         "classical_full": (ClassicalSegmenter(), "full", False),
         "classical_branch": (ClassicalSegmenter(largest_only=True), "branch", False),
     }
@@ -118,7 +128,8 @@ def score(out_json: Path | None) -> dict[str, object]:
         return display(fr["envelope"], fr["fan"], ref, gain, dr)
 
     images = np.stack([shown(fr, 0.0, 60.0) for fr in frames])
-    result: dict[str, object] = {"n_frames": len(frames), "phantoms": sorted({int(fr["seed"]) for fr in frames}), "models": {}}
+    result: dict[str, object] = {"n_frames": len(frames), "phantoms": sorted({int(fr["seed"]) for fr in frames}), "models": {},
+                                 "weights": {k: m[0].identity().model_dump() for k, m in models.items() if not k.startswith("classical")}}
     lumen_db = []
     for fr, img in zip(frames, images):
         liver = (fr["labels"] == Tissue.LIVER) & fr["fan"]
@@ -155,10 +166,11 @@ def main() -> int:
     ap.add_argument("--render", type=int, default=0, help="render the first N frames of the fixed set (missing ones only)")
     ap.add_argument("--density", type=float, default=XsimParams().density_per_mm2, help="scatterers per mm^2")
     ap.add_argument("--out", default="logs/xsim/results.json")
+    ap.add_argument("--weights", type=Path, default=None, help="score the U-Nets in this folder (full/branch .pt + .json) instead of the package's")
     args = ap.parse_args()
     if args.render:
         render(args.render, XsimParams(density_per_mm2=args.density))
-    result = score(Path(args.out))
+    result = score(Path(args.out), args.weights)
     print(json.dumps(result, indent=1))
     return 0
 
