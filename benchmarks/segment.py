@@ -38,7 +38,10 @@ def time_per_frame(seg: Segmenter, frames: np.ndarray, repeats: int, post_lcc: b
     return float(np.median(per_frame)), float(np.percentile(per_frame, 90))
 
 
-def quality(data_root: Path, out_json: Path | None, profile: str = "bench", weights_dir: Path | None = None, sets_wanted: tuple[str, ...] = ("grid", "acquire")) -> None:
+def quality(
+    data_root: Path, out_json: Path | None, profile: str = "bench", weights_dir: Path | None = None,
+    sets_wanted: tuple[str, ...] = ("grid", "acquire"), baseline: bool = True,
+) -> None:
     from liverfsm.vision.dataset import (
         MANIFEST_NAME,
         acquisition_heldout_params,
@@ -64,7 +67,7 @@ def quality(data_root: Path, out_json: Path | None, profile: str = "bench", weig
               f"{len(man.params.placements)} placements, {man.n_frames} frames, manifest {man.hash}")
         print(f"{'model':<7}{'segmenter':<16}{'lcc':>4}{'P':>7}{'R':>7}{'Dice':>7}  {'mean P':>7}{'mean R':>7}{'mean D':>7}{'portal FP':>10}")
         for model in ("full", "branch"):
-            cands: list[tuple[str, Segmenter]] = [("classical", ClassicalSegmenter(largest_only=model == "branch"))]
+            cands: list[tuple[str, Segmenter]] = [("classical", ClassicalSegmenter(largest_only=model == "branch"))] if baseline else []
             if weights_dir is not None:
                 cands.insert(0, (f"unet-{model}", UNetSegmenter.from_files(weights_dir / f"{model}.pt", weights_dir / f"{model}.json")))
             elif package_weights_exist(model):
@@ -93,9 +96,10 @@ def main() -> None:
     ap.add_argument("--profile", default="bench", help="quality: the held-out frames' ultrasound profile (bench, bench_cl, bench_linear, hard)")
     ap.add_argument("--weights", type=Path, default=None, help="quality: the U-Nets in this folder (full/branch .pt + .json) instead of the package's")
     ap.add_argument("--sets", default="grid,acquire", help="quality: which held-out sets (grid, acquire)")
+    ap.add_argument("--no-baseline", action="store_true", help="quality: skip the classical baseline (it does not depend on the weights)")
     args = ap.parse_args()
     if args.quality:
-        quality(args.data, args.out, args.profile, args.weights, tuple(args.sets.split(",")))
+        quality(args.data, args.out, args.profile, args.weights, tuple(args.sets.split(",")), baseline=not args.no_baseline)
         return
     rng = np.random.default_rng(0)
     segmenters: dict[str, Segmenter] = {"classical": ClassicalSegmenter()}
