@@ -147,8 +147,8 @@ def ultrasound_params_for(profile: str) -> UltrasoundParams:
     :data:`VSCAN_AIR_CL` (the fan, the elevation slab, side-lobe clutter, coupling loss,
     out-of-plane speckle decorrelation); ``hard`` adds them to its harder appearance.
     ``bench`` keeps the linear thin plane and only the artefacts the shipped U-Nets were
-    measured to tolerate (reverberation, edge shadows) until they are retrained on the fan
-    (docs/evaluation-notes.md, "The probe's image").
+    measured to tolerate (reverberation, edge shadows) until the branching-point model clears
+    0.85 Dice on the fan (retrained on it: 0.824; docs/evaluation-notes.md, "The probe's image").
     """
     if profile == "ideal":
         return UltrasoundParams(

@@ -44,7 +44,7 @@ class AugmentParams(BaseModel):
     speckle_blur_sigma_px: tuple[float, float] = (0.0, 0.9)
     speckle_blur_p: float = 0.4
     scanner: ScannerAugmentParams | None = Field(
-        None, description="randomise what a scanner varies (liverfsm.vision.scanner_augment) before the steps above; off for the shipped weights"
+        None, description="randomise what a scanner varies (liverfsm.vision.scanner_augment) before the steps above; on for the shipped weights"
     )
 
 

@@ -215,7 +215,7 @@ def test_displacement_is_millimetres_at_the_surface_and_vanishes_deep() -> None:
     np.testing.assert_allclose(p + displacement_probe_mm(p, 20.0, params), q, atol=0.05)  # 3 iterations
 
 
-@pytest.mark.parametrize("profile", ["ideal", "bench", "hard"])
+@pytest.mark.parametrize("profile", ["ideal", "bench", "bench_linear", "hard"])
 def test_profiles_render(phantom, profile) -> None:
     sim = UltrasoundSim(phantom, ultrasound_params_for(profile), seed=4)
     img, _ = sim.render(pose_on_body(phantom, 0.0, 0.0), 20.0)
