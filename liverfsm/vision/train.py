@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
-from liverfsm.vision.dataset import Frames, load_frames, read_manifest
+from liverfsm.vision.dataset import FovOf, Frames, load_frames, read_manifest
 from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
 from liverfsm.vision.scanner_augment import ScannerAugmentParams, scanner_augment
 from liverfsm.vision.segment import EpochRecord, Segmenter, SegmenterMeta
@@ -173,7 +173,7 @@ def _progress_bar(epoch: int, epochs: int, done: int, total: int, loss: float) -
     sys.stderr.flush()
 
 
-def _split_frames(dataset_dir: str | Path, p: TrainParams) -> tuple[Frames, Frames, str]:
+def _split_frames(dataset_dir: str | Path, p: TrainParams, fov_of: FovOf | None = None) -> tuple[Frames, Frames, str]:
     """Training and validation frames: whole seeds (phantoms or sessions) held out; a rig
     dataset of one session holds out its last grid rows instead (neighbouring rows look alike,
     so its validation figures flatter the model; collect a second session to validate on)."""
@@ -181,7 +181,7 @@ def _split_frames(dataset_dir: str | Path, p: TrainParams) -> tuple[Frames, Fram
     seeds = sorted({s.seed for s in manifest.shards if s.labels != "none"})
     if not seeds:
         raise ValueError(f"{dataset_dir}: no labelled frames (label a grid dataset with AutoLabel or `liverfsm dataset import`)")
-    load = lambda **kw: load_frames(dataset_dir, p.input_rows, p.input_cols, min_confidence=p.min_label_confidence, **kw)  # noqa: E731
+    load = lambda **kw: load_frames(dataset_dir, p.input_rows, p.input_cols, min_confidence=p.min_label_confidence, fov_of=fov_of, **kw)  # noqa: E731
     if manifest.origin == "rig" and len(seeds) == 1 and p.val_seeds is None:
         rows = sorted({s.placement for s in manifest.shards if s.labels != "none"})
         if len(rows) < 2:
@@ -203,8 +203,12 @@ def train(
     params: TrainParams | None = None,
     command: str | None = None,
     progress: bool = True,
+    fov_of: FovOf | None = None,
 ) -> TrainResult:
     """Train one model on ``dataset_dir``; write ``<model>.pt`` (state_dict) and ``<model>.json``.
+
+    ``fov_of``: twin profiles' fields of view (the scanner randomisation keeps the display black
+    outside them); ``liverfsm train`` passes the twin's.
 
     ``epochs`` and ``seed`` override ``params`` when given; otherwise its values (defaults
     :class:`TrainParams`'s) stand.
@@ -218,14 +222,14 @@ def train(
     t_start = time.perf_counter()
 
     manifest = read_manifest(dataset_dir)
-    frames_train, frames_val, split = _split_frames(dataset_dir, p)
+    frames_train, frames_val, split = _split_frames(dataset_dir, p, fov_of)
     y_train = frames_train.full if model == "full" else frames_train.branch
     y_val = frames_val.full if model == "full" else frames_val.branch
     n_own = len(y_train)
     if p.twin_data is not None:
         twin = read_manifest(p.twin_data)
         twin_seeds = sorted({s.seed for s in twin.shards})
-        twin_train = load_frames(p.twin_data, p.input_rows, p.input_cols, seeds=twin_seeds[:-1] or twin_seeds)
+        twin_train = load_frames(p.twin_data, p.input_rows, p.input_cols, seeds=twin_seeds[:-1] or twin_seeds, fov_of=fov_of)
         frames_train = Frames(
             images=np.concatenate([frames_train.images, twin_train.images]),
             full=np.concatenate([frames_train.full, twin_train.full]),

@@ -73,7 +73,8 @@ def test_fan_drops_labels_outside_and_training_draws_are_reproducible() -> None:
 
 def test_outside_the_probes_field_of_view_stays_black() -> None:
     """A convex profile's frame is black outside its fan: no clutter floor, gain or noise lands there."""
-    from liverfsm.vision.dataset import resize_mask, twin_fov_mask
+    from liverfsm.drivers.sim.collect import twin_fov_mask
+    from liverfsm.vision.dataset import resize_mask
 
     img, lumen = twin_like_frame(np.random.default_rng(6))
     fov = resize_mask(twin_fov_mask("bench_cl", (300, 160), (0.5, 0.5)), 128, 64)
