@@ -4,7 +4,7 @@ A state plugin is a class with a pydantic ``Params`` model, the outcomes it may 
 context keys it reads and writes, and ``run(ctx) -> outcome``. Plugins are found three ways:
 the engine's own built-ins, installed packages through an entry-point group, and
 ``module:Class`` references to a user's own module. The same registry mechanism finds
-watchdog monitors, backends, mission inputs and CLI commands, so the engine imports nothing
+watchdog monitors, backends, mission inputs, run observers and CLI commands, so the engine imports nothing
 from ``states/`` or ``drivers/``.
 """
 
@@ -94,6 +94,7 @@ BACKEND_GROUP = "liverfsm.backends"
 BACKEND_OPTIONS_GROUP = "liverfsm.backend_options"  # a backend's command-line options, keyed like BACKEND_GROUP
 INPUT_GROUP = "liverfsm.inputs"
 COMMAND_GROUP = "liverfsm.commands"
+OBSERVER_GROUP = "liverfsm.observers"
 
 
 class RegistryError(LookupError):
@@ -197,6 +198,12 @@ def backend_options_registry() -> "Registry[Any]":
     from liverfsm.backend import BackendOptions
 
     return Registry(BACKEND_OPTIONS_GROUP, BackendOptions)
+
+
+def observer_registry() -> "Registry[Any]":
+    from liverfsm.observe import Observer
+
+    return Registry(OBSERVER_GROUP, Observer)
 
 
 def input_registry() -> Registry[type[Input]]:
