@@ -6,6 +6,6 @@ from __future__ import annotations
 
 from typing import Literal, get_args
 
-ProfileName = Literal["ideal", "bench", "bench_cl", "hard"]
+ProfileName = Literal["ideal", "bench", "bench_cl", "bench_linear", "hard"]
 PROFILE_NAMES: tuple[str, ...] = get_args(ProfileName)
 DEFAULT_PROFILE: ProfileName = "bench"

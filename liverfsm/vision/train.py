@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
-from liverfsm.vision.dataset import Frames, load_frames, read_manifest
+from liverfsm.vision.dataset import FovOf, Frames, load_frames, read_manifest
 from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
 from liverfsm.vision.scanner_augment import ScannerAugmentParams, scanner_augment
 from liverfsm.vision.segment import EpochRecord, Segmenter, SegmenterMeta
@@ -44,7 +44,7 @@ class AugmentParams(BaseModel):
     speckle_blur_sigma_px: tuple[float, float] = (0.0, 0.9)
     speckle_blur_p: float = 0.4
     scanner: ScannerAugmentParams | None = Field(
-        None, description="randomise what a scanner varies (liverfsm.vision.scanner_augment) before the steps above; off for the shipped weights"
+        None, description="randomise what a scanner varies (liverfsm.vision.scanner_augment) before the steps above; on for the shipped weights"
     )
 
 
@@ -87,10 +87,12 @@ class TrainResult(BaseModel):
     step_losses: list[float] = Field(description="training loss of every optimiser step, in order")
 
 
-def augment_sample(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: AugmentParams) -> tuple[np.ndarray, np.ndarray]:
-    """One augmented (image float32 in [0, ~1.5], mask bool) pair at the network's input size."""
+def augment_sample(
+    image: np.ndarray, mask: np.ndarray, rng: np.random.Generator, p: AugmentParams, fov: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """One augmented (image float32 in [0, ~1.5], mask bool) pair at the network's input size (``fov``: the probe's field of view)."""
     if p.scanner is not None:
-        image, mask = scanner_augment(image, mask, rng, p.scanner)
+        image, mask = scanner_augment(image, mask, rng, p.scanner, fov)
     img = image.astype(np.float32) / 255.0
     m = mask.astype(np.float32)
     rows, cols = img.shape
@@ -113,12 +115,14 @@ def augment_sample(image: np.ndarray, mask: np.ndarray, rng: np.random.Generator
     return np.clip(img, 0.0, 2.0).astype(np.float32), m >= 0.5
 
 
-def _batch_tensors(images: np.ndarray, masks: np.ndarray, idx: np.ndarray, rng: np.random.Generator | None, p: AugmentParams) -> tuple[torch.Tensor, torch.Tensor]:
+def _batch_tensors(
+    images: np.ndarray, masks: np.ndarray, idx: np.ndarray, rng: np.random.Generator | None, p: AugmentParams, fov: np.ndarray | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
     if rng is None:
         x = images[idx].astype(np.float32) / 255.0
         y = masks[idx]
     else:
-        pairs = [augment_sample(images[i], masks[i], rng, p) for i in idx]
+        pairs = [augment_sample(images[i], masks[i], rng, p, None if fov is None else fov[i]) for i in idx]
         x = np.stack([a for a, _ in pairs])
         y = np.stack([b for _, b in pairs])
     return torch.from_numpy(np.ascontiguousarray(x))[:, None], torch.from_numpy(np.ascontiguousarray(y)).long()
@@ -169,7 +173,7 @@ def _progress_bar(epoch: int, epochs: int, done: int, total: int, loss: float) -
     sys.stderr.flush()
 
 
-def _split_frames(dataset_dir: str | Path, p: TrainParams) -> tuple[Frames, Frames, str]:
+def _split_frames(dataset_dir: str | Path, p: TrainParams, fov_of: FovOf | None = None) -> tuple[Frames, Frames, str]:
     """Training and validation frames: whole seeds (phantoms or sessions) held out; a rig
     dataset of one session holds out its last grid rows instead (neighbouring rows look alike,
     so its validation figures flatter the model; collect a second session to validate on)."""
@@ -177,7 +181,7 @@ def _split_frames(dataset_dir: str | Path, p: TrainParams) -> tuple[Frames, Fram
     seeds = sorted({s.seed for s in manifest.shards if s.labels != "none"})
     if not seeds:
         raise ValueError(f"{dataset_dir}: no labelled frames (label a grid dataset with AutoLabel or `liverfsm dataset import`)")
-    load = lambda **kw: load_frames(dataset_dir, p.input_rows, p.input_cols, min_confidence=p.min_label_confidence, **kw)  # noqa: E731
+    load = lambda **kw: load_frames(dataset_dir, p.input_rows, p.input_cols, min_confidence=p.min_label_confidence, fov_of=fov_of, **kw)  # noqa: E731
     if manifest.origin == "rig" and len(seeds) == 1 and p.val_seeds is None:
         rows = sorted({s.placement for s in manifest.shards if s.labels != "none"})
         if len(rows) < 2:
@@ -199,8 +203,12 @@ def train(
     params: TrainParams | None = None,
     command: str | None = None,
     progress: bool = True,
+    fov_of: FovOf | None = None,
 ) -> TrainResult:
     """Train one model on ``dataset_dir``; write ``<model>.pt`` (state_dict) and ``<model>.json``.
+
+    ``fov_of``: twin profiles' fields of view (the scanner randomisation keeps the display black
+    outside them); ``liverfsm train`` passes the twin's.
 
     ``epochs`` and ``seed`` override ``params`` when given; otherwise its values (defaults
     :class:`TrainParams`'s) stand.
@@ -214,20 +222,21 @@ def train(
     t_start = time.perf_counter()
 
     manifest = read_manifest(dataset_dir)
-    frames_train, frames_val, split = _split_frames(dataset_dir, p)
+    frames_train, frames_val, split = _split_frames(dataset_dir, p, fov_of)
     y_train = frames_train.full if model == "full" else frames_train.branch
     y_val = frames_val.full if model == "full" else frames_val.branch
     n_own = len(y_train)
     if p.twin_data is not None:
         twin = read_manifest(p.twin_data)
         twin_seeds = sorted({s.seed for s in twin.shards})
-        twin_train = load_frames(p.twin_data, p.input_rows, p.input_cols, seeds=twin_seeds[:-1] or twin_seeds)
+        twin_train = load_frames(p.twin_data, p.input_rows, p.input_cols, seeds=twin_seeds[:-1] or twin_seeds, fov_of=fov_of)
         frames_train = Frames(
             images=np.concatenate([frames_train.images, twin_train.images]),
             full=np.concatenate([frames_train.full, twin_train.full]),
             branch=np.concatenate([frames_train.branch, twin_train.branch]),
             portal=np.concatenate([frames_train.portal, twin_train.portal]),
             seeds=np.concatenate([frames_train.seeds, twin_train.seeds]),
+            fov=np.concatenate([frames_train.fov, twin_train.fov]),
         )
         y_train = frames_train.full if model == "full" else frames_train.branch
         split += f"; twin frames mixed in: {len(y_train) - n_own} from {p.twin_data} at a {p.twin_share:.0%} share of each epoch's draws"
@@ -262,7 +271,7 @@ def train(
         losses = []
         for b in range(steps_per_epoch):
             idx = order[b * p.batch_size : (b + 1) * p.batch_size]
-            x, y = _batch_tensors(frames_train.images, y_train, idx, rng, p.augment)
+            x, y = _batch_tensors(frames_train.images, y_train, idx, rng, p.augment, frames_train.fov)
             opt.zero_grad(set_to_none=True)
             loss = loss_fn(net(x), y, p.dice_loss_weight)
             loss.backward()
