@@ -172,3 +172,10 @@ def _progress(done: int, total: int, t0: float, what: str) -> None:
         if done == total:
             sys.stderr.write("\n")
         sys.stderr.flush()
+
+
+def twin_fov_mask(profile: str, shape: tuple[int, int], spacing_mm: tuple[float, float]) -> np.ndarray:
+    """The pixels inside a twin profile's field of view (a convex probe's fan; a linear probe's whole frame)."""
+    from liverfsm.fan import frame_mask
+
+    return frame_mask(ultrasound_params_for(profile).fan, shape, spacing_mm)

@@ -102,8 +102,10 @@ def _bench(name: ProfileName, probe: dict[str, object]) -> SimProfile:
     """The paper's bench; ``probe``: the ultrasound probe's geometry and artefacts.
 
     ``bench`` keeps the linear thin plane and only the artefacts the shipped U-Nets were
-    measured to tolerate (reverberation, edge shadows) until they are retrained on the fan
-    (docs/evaluation-notes.md, "The probe's image"); ``bench_cl`` images through the paper's
+    measured to tolerate (reverberation, edge shadows) until the branching-point model clears
+    0.85 Dice on the fan (retrained on it: 0.824; docs/evaluation-notes.md, "The probe's
+    image"); ``bench_linear`` is that linear bench under a name that keeps it when ``bench``
+    moves to the fan (training data, the cross-simulator frames' planes); ``bench_cl`` images through the paper's
     convex probe with every artefact of :data:`VSCAN_AIR_CL` (the fan, the elevation slab,
     side-lobe clutter, coupling loss, out-of-plane speckle decorrelation).
     """
@@ -182,6 +184,7 @@ PROFILES: dict[str, Callable[[], SimProfile]] = {
     "ideal": _ideal,
     "bench": lambda: _bench("bench", {k: VSCAN_AIR_CL[k] for k in _TOLERATED_BY_SHIPPED_UNETS}),
     "bench_cl": lambda: _bench("bench_cl", VSCAN_AIR_CL),  # bench's world, the paper's convex probe
+    "bench_linear": lambda: _bench("bench_linear", {k: VSCAN_AIR_CL[k] for k in _TOLERATED_BY_SHIPPED_UNETS}),  # bench's linear thin plane
     "hard": _hard,
 }
 """The one profile table: name -> a builder of that profile (fresh objects each call)."""

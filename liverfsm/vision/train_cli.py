@@ -64,7 +64,9 @@ def run(args: argparse.Namespace) -> int:
     data = Path(args.data)
     ensure_dataset(data)
     command = args.command_line or "liverfsm " + shlex.join(sys.argv[1:])
-    result = train(args.model, data, out_dir=args.out, params=train_params(args), command=command)
+    from liverfsm.drivers.sim.collect import twin_fov_mask  # the twin profiles' fans (a command module joins the layers)
+
+    result = train(args.model, data, out_dir=args.out, params=train_params(args), command=command, fov_of=twin_fov_mask)
     m = result.val_metrics
     print(
         f"{args.model}: validation precision {m.precision:.3f} recall {m.recall:.3f} Dice {m.dice:.3f}; "
