@@ -47,6 +47,9 @@ _STREAM_ARM = 303
 _STREAM_US = 404
 _STREAM_CAMERA = 505
 _STREAM_SLIP = 606
+# the UR5e's tool force/torque sensor measures +-50 N and +-10 Nm (datasheet): a zero or a
+# drift outside that is no reading of it
+FORCE_SENSOR_RANGE = (50.0, 10_000.0)  # N, Nmm
 
 
 class SimSettings(BaseModel):
@@ -350,7 +353,9 @@ class SimRig(Rig):
         return annotated(ct.seed, ct.spec.model_dump_json(), params)
 
     def snapshot(self) -> dict[str, Any]:
-        snap = {"t_s": self.clock.now(), "T_base_from_tcp": self.robot.tcp_pose().tolist()}
+        snap: dict[str, Any] = {"t_s": self.clock.now(), "T_base_from_tcp": self.robot.tcp_pose().tolist()}
+        if isinstance(self.robot, SimRobot):
+            snap["force_sensor"] = self.robot.force_sensor_state()
         if self.world.motion.slips:
             snap["phantom_slips"] = self.world.motion.to_json()
         return snap
@@ -360,12 +365,17 @@ class SimRig(Rig):
 
         The snapshot is checked against the caps first (ValueError: the run stops with exit 2
         before anything moves): a finite rigid pose inside the capped workspace whose contact
-        force is under the force cap, and a finite, non-negative mission time.
+        force is under the force cap, and a finite, non-negative mission time. The force
+        sensor's zero and drift are put back too: without them a resumed run read the sensor's
+        bias as contact force until its next touch-down re-zeroed it.
         """
         robot = self.robot
-        unknown = set(snapshot) - {"t_s", "T_base_from_tcp", "phantom_slips"}
+        unknown = set(snapshot) - {"t_s", "T_base_from_tcp", "phantom_slips", "force_sensor"}
         if unknown:
             raise ValueError(f"unknown snapshot keys {sorted(unknown)[:5]}")
+        sensor = snapshot.get("force_sensor")
+        if sensor is not None:
+            _check_force_sensor(sensor)
         t = snapshot.get("t_s", 0.0)
         if isinstance(t, bool) or not isinstance(t, (int, float)) or not (0.0 <= float(t) <= 1e7):
             raise ValueError(f"t_s {str(t)[:40]} is not a mission time in [0, 1e7] s")
@@ -394,6 +404,8 @@ class SimRig(Rig):
         t = float(t)
         if isinstance(self.clock, VirtualClock) and t > self.clock.now():
             self.clock.advance(t - self.clock.now())
+        if sensor is not None and isinstance(robot, SimRobot):
+            robot.restore_force_sensor(sensor)  # after the clock: the drift of the time skipped is replaced
         if slips.slips:  # the phantom stays where it slipped to
             self.world.motion.restore(snapshot["phantom_slips"])
             if isinstance(robot, SimRobot):
@@ -403,6 +415,16 @@ class SimRig(Rig):
     def world(self) -> SimWorld:
         assert isinstance(self.truth, SimWorld)
         return self.truth
+
+
+def _check_force_sensor(sensor: Any) -> None:
+    """A snapshot's force_sensor: {"zero": 6 numbers, "drift": 6 numbers}, finite and within the sensor's range."""
+    if not isinstance(sensor, dict) or set(sensor) != {"zero", "drift"}:
+        raise ValueError("force_sensor is not {zero: [6 numbers], drift: [6 numbers]}")
+    for key, values in sensor.items():
+        ok = isinstance(values, list) and len(values) == 6 and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values)
+        if not ok or not all(abs(float(v)) <= FORCE_SENSOR_RANGE[i // 3] for i, v in enumerate(values)):
+            raise ValueError(f"force_sensor.{key} is not 6 finite numbers within +-{FORCE_SENSOR_RANGE[0]:g} N / +-{FORCE_SENSOR_RANGE[1]:g} Nmm")
 
 
 def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs | None) -> SimRig:

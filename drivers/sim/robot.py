@@ -235,6 +235,17 @@ class SimArm:
             if self._slip.step(self.t_s - dt_s, push, tz, (x, y)) is not None:
                 self.forget_surface()
 
+    def sensor_drift(self) -> np.ndarray:
+        """(6,) the force/torque sensor's drift at the last advance (fx, fy, fz N; tx, ty, tz Nmm)."""
+        i = self._block_i - 1
+        return self._drift_base + (self._drift_cum[i] if i >= 0 else 0.0)
+
+    def set_sensor_drift(self, drift: np.ndarray) -> None:
+        """Put the sensor's drift where it was (a restored checkpoint); the walk goes on from there."""
+        delta = np.asarray(drift, dtype=float).reshape(6) - self.sensor_drift()
+        self._drift_base = self._drift_base + delta  # every later sample is _pre[i] + _drift_base
+        self._wrench = self._wrench + delta
+
     def forget_surface(self) -> None:
         """The body moved under the probe (a slip, a restored checkpoint): re-read the surface next tick."""
         self._cache = None
@@ -532,6 +543,24 @@ class SimRobot:
             self._tick(self.arm.pose(), 0.0)
             acc += self.arm._wrench
         self._zero = acc / n
+        self._zero3 = self._zero[:3]
+        self._filtered = (self.arm._wrench[:3] - self._zero3).tolist()
+
+    def force_sensor_state(self) -> dict[str, list[float]]:
+        """The sensor's zero (the offset zero_force_sensor took) and its drift now, as a checkpoint keeps them.
+
+        Both are (fx, fy, fz N; tx, ty, tz Nmm). A controller keeps its zero across a restarted
+        program and the sensor's drift goes on, so a resumed run reads the zeroed force the run
+        it resumes read.
+        """
+        self._catch_up()
+        return {"zero": self._zero.tolist(), "drift": self.arm.sensor_drift().tolist()}
+
+    def restore_force_sensor(self, state: dict[str, list[float]]) -> None:
+        """Set the sensor's zero and drift from :meth:`force_sensor_state` (after the clock was put forward)."""
+        self._catch_up()
+        self.arm.set_sensor_drift(np.asarray(state["drift"], dtype=float))
+        self._zero = np.asarray(state["zero"], dtype=float).reshape(6).copy()
         self._zero3 = self._zero[:3]
         self._filtered = (self.arm._wrench[:3] - self._zero3).tolist()
 

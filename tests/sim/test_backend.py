@@ -237,3 +237,54 @@ def test_backend_open_applies_the_command_line_options():
     snap = rig.snapshot()
     assert snap["t_s"] == 0.0 and np.allclose(snap["T_base_from_tcp"], rig.robot.tcp_pose())
     rig.close()
+
+
+def sensor_error_n(rig: SimRig, samples: int = 50) -> np.ndarray:
+    """(3,) what the zeroed force reading gets wrong, averaged over ``samples`` ticks (the noise averages out)."""
+    arm = rig.robot.arm
+    err = np.zeros(3)
+    for _ in range(samples):
+        rig.robot.settle(arm.params.tick_s)
+        err += rig.robot.contact_force_n() - np.array([arm._fx, arm._fy, arm._fz])
+    return err / samples
+
+
+def test_restore_puts_the_force_sensor_back():
+    """A checkpoint taken in contact, restored in a fresh rig: the zeroed force is as right as before, not bias + force."""
+    a, _ = build(seed=3, phantom=COARSE)
+    scripted_scan(a, n_frames=1)
+    assert abs(np.linalg.norm(a.robot.contact_force_n()) - 20.0) < 3.5
+    before = sensor_error_n(a)
+    snap = a.snapshot()
+    assert set(snap["force_sensor"]) == {"zero", "drift"}
+    bias = np.linalg.norm(snap["force_sensor"]["zero"][:3])
+    assert bias > 2.0  # the bench sensor's bias (3 N per axis)
+
+    def resumed(snapshot: dict) -> np.ndarray:
+        b, _ = build(seed=3, phantom=COARSE)
+        b.restore(snapshot)
+        assert b.clock.now() == pytest.approx(a.clock.now(), abs=0.01)
+        return sensor_error_n(b)
+
+    assert np.linalg.norm(resumed(snap) - before) < 0.3  # the same sensor, zero and drift
+    # without it (the defect): the fresh rig's unzeroed sensor adds its bias to the contact force
+    old = {k: v for k, v in snap.items() if k != "force_sensor"}
+    assert np.linalg.norm(resumed(old)) > 0.8 * bias
+
+
+@pytest.mark.parametrize(
+    "sensor",
+    [
+        {"zero": [0.0] * 6},
+        {"zero": [0.0] * 5, "drift": [0.0] * 6},
+        {"zero": [0.0] * 6, "drift": [float("nan")] + [0.0] * 5},
+        {"zero": [60.0] + [0.0] * 5, "drift": [0.0] * 6},
+        {"zero": [True] * 6, "drift": [0.0] * 6},
+        [0.0] * 12,
+    ],
+)
+def test_restore_refuses_a_malformed_force_sensor(sensor):
+    rig, _ = build(seed=1, phantom=COARSE)
+    snap = rig.snapshot()
+    with pytest.raises(ValueError, match="force_sensor"):
+        rig.restore({**snap, "force_sensor": sensor})
