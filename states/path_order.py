@@ -52,3 +52,19 @@ def visit_order(start_xy: np.ndarray, points_xy: np.ndarray, slide_mm: float, li
         if not improved:
             break
     return [int(t) - 1 for t in tour_arr[1:]]
+
+
+def sweep_order(centres_x_mm: np.ndarray) -> list[int]:
+    """Indices of sweeps along one line, each run towards +x, in the order that keeps their transfers short.
+
+    SliceMatch sweeps every target's S mm along x on the line y = p_branch y, always towards +x,
+    so a transfer runs from one sweep's end (centre + S/2) to the next one's start (centre -
+    S/2): |gap - S| for the next sweep up the line, gap + S for one down it. Ascending centres
+    make every transfer |gap - S|, shorter than a sweep; an order of the centres alone
+    (:func:`visit_order`) is blind to the direction, and among its near-equal tours one that
+    steps down the line pays S more per step and, past ``max_slide_mm``, a lift (seed 6100: a
+    1e-13 mm change of the registration swapped the tours, +9 s of SliceMatch's 81 s). Equal
+    centres keep the given order.
+    """
+    return [int(i) for i in np.argsort(np.asarray(centres_x_mm, dtype=float).reshape(-1), kind="stable")]
+

@@ -15,8 +15,8 @@ that fits all frames best is the registration's local error along x
 sweep's offset is kept only when it clearly beats offset 0 away from the search's edge, and
 only where the annotation covers every CT plane compared (the IVC's annotated stretch);
 otherwise the registration's g_hat_x stands. Targets within ``share_mm`` of an earlier
-sweep's centre reuse its offset. The sweeps are visited in the order of
-:func:`liverfsm.states.path_order.visit_order` (the estimates keep the targets' order).
+sweep's centre reuse its offset. The sweeps are visited up the line in the order of
+:func:`liverfsm.states.path_order.sweep_order` (the estimates keep the targets' order).
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from pydantic import BaseModel, Field
 from liverfsm.context import Context
 from liverfsm.geometry import apply, invert, probe_down_pose
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, rig_of, settled_frame
-from liverfsm.states.path_order import visit_order
+from liverfsm.states.motion import BodyMoves, MotionParams, rig_of, settled_frame
+from liverfsm.states.path_order import sweep_order
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.omia import OmiaMatcher, resample_mask
 from liverfsm.vision.segment import make_segmenter, segment_frame
@@ -113,8 +113,7 @@ class SliceMatch(State):
         matches: dict[tuple[float, ...], SweepMatch] = {}
         moves = BodyMoves(ctx, p.motion)
         targets = np.asarray(ctx.get("targets"), dtype=float).reshape(-1, 3)
-        sweep_at = np.column_stack([apply(T, targets)[:, 0], np.full(len(targets), p_branch[1])])
-        for i in visit_order(probe_position(rig)[:2], sweep_at, p.motion.max_slide_mm):
+        for i in sweep_order(apply(T, targets)[:, 0]):
             g = targets[i]
             g_hat = apply(T, g)
             xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))

@@ -19,7 +19,7 @@ from liverfsm.geometry import probe_down_pose
 from liverfsm.states.body_surface import BodySurface, camera_surface
 from liverfsm.states.contact import body_mask
 from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, PressParams, touch_down
-from liverfsm.states.path_order import visit_order
+from liverfsm.states.path_order import sweep_order, visit_order
 from liverfsm.watchdog import Monitor, Trip, Watchdogs
 
 from tests.sim.doubles import EllipticCylinder
@@ -182,3 +182,21 @@ def test_visit_order_walks_grid_columns_in_contact() -> None:
     steps = np.linalg.norm(np.diff(grid[order], axis=0), axis=1)
     assert steps.max() < 25.0
     assert steps.sum() < 0.25 * np.linalg.norm(np.diff(grid, axis=0), axis=1).sum()  # the list's order: 9 jumps back of 100 mm
+
+
+def test_sweeps_up_the_line_slide_between_them_whatever_the_rounding() -> None:
+    """SliceMatch's sweeps (20 mm each, towards +x) of the eval grid's 10 centres, 2.3 mm apart,
+    from a probe in the middle: every transfer from a sweep's end to the next one's start slides,
+    and a 1e-12 mm change of the centres (the paper registration's run-to-run noise) keeps the order."""
+    rng = np.random.default_rng(0)
+    centres = 413.7 + 2.35 * rng.permutation(10)
+    order = sweep_order(centres)
+    assert sorted(order) == list(range(10)) and np.all(np.diff(centres[order]) > 0)
+    ends, starts = centres[order][:-1] + 10.0, centres[order][1:] - 10.0
+    assert np.abs(starts - ends).max() < 25.0
+    assert sweep_order(centres + rng.normal(0.0, 1e-12, 10)) == order
+    # an order of the centres alone walks down the line from a probe above it: each transfer is gap + 20 mm
+    tour = centres[visit_order(np.array([440.0, 0.0]), np.column_stack([centres, np.zeros(10)]), 25.0)]
+    assert np.all(np.diff(tour) < 0)
+    assert np.abs(np.diff(tour)).sum() + 9 * 20.0 > 1.2 * np.abs(starts - ends).sum()
+    assert sweep_order([5.0, 1.0, 5.0, 3.0]) == [1, 3, 0, 2]  # equal centres keep the given order
