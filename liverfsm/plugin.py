@@ -4,7 +4,7 @@ A state plugin is a class with a pydantic ``Params`` model, the outcomes it may 
 context keys it reads and writes, and ``run(ctx) -> outcome``. Plugins are found three ways:
 the engine's own built-ins, installed packages through an entry-point group, and
 ``module:Class`` references to a user's own module. The same registry mechanism finds
-watchdog monitors, backends, mission inputs and CLI commands, so the engine imports nothing
+watchdog monitors, backends, mission inputs, run observers and CLI commands, so the engine imports nothing
 from ``states/`` or ``drivers/``.
 """
 
@@ -91,8 +91,10 @@ T = TypeVar("T")
 STATE_GROUP = "liverfsm.states"
 MONITOR_GROUP = "liverfsm.watchdogs"
 BACKEND_GROUP = "liverfsm.backends"
+BACKEND_OPTIONS_GROUP = "liverfsm.backend_options"  # a backend's command-line options, keyed like BACKEND_GROUP
 INPUT_GROUP = "liverfsm.inputs"
 COMMAND_GROUP = "liverfsm.commands"
+OBSERVER_GROUP = "liverfsm.observers"
 
 
 class RegistryError(LookupError):
@@ -189,6 +191,19 @@ def backend_registry() -> "Registry[Any]":
     from liverfsm.backend import Backend
 
     return Registry(BACKEND_GROUP, Backend, builtins={"none": "liverfsm.backend:NoBackend"})
+
+
+def backend_options_registry() -> "Registry[Any]":
+    """Each backend's options model (light modules: ``liverfsm run`` declares their flags at start)."""
+    from liverfsm.backend import BackendOptions
+
+    return Registry(BACKEND_OPTIONS_GROUP, BackendOptions)
+
+
+def observer_registry() -> "Registry[Any]":
+    from liverfsm.observe import Observer
+
+    return Registry(OBSERVER_GROUP, Observer)
 
 
 def input_registry() -> Registry[type[Input]]:

@@ -14,10 +14,11 @@ Entity layout::
     world/robot/trajectory          LineStrips3D, the TCP path so far (points >= 1 mm apart)
     world/probe                     Transform3D, T_base_from_probe: its translation at 50 Hz from the ticks
                                     (the probe tip is the TCP), the whole pose per US frame
-    world/probe/us                  Transform3D + Pinhole: the metric image plane in the probe frame (from the first frame on)
+    world/probe/us                  Transform3D + Pinhole: the metric image plane in the probe frame (from the first frame on;
+                                    before it, from t = 0, a pinhole that draws nothing: the 2D entities under it have one)
     world/probe/us/image            EncodedImage (JPEG), every US frame a state reads
     world/probe/us/mask             SegmentationImage, its HV mask (cleared for frames no state segments)
-    world/camera                    Transform3D + Pinhole of the RGB-D camera at capture
+    world/camera                    Transform3D + Pinhole of the RGB-D camera at capture (a pinhole that draws nothing from t = 0 on)
     world/camera/rgb                EncodedImage (JPEG)
     world/camera/depth              DepthImage (uint16 mm)
     world/camera/body_mask          SegmentationImage, the body region
@@ -33,6 +34,7 @@ Entity layout::
     world/targets/g_hat             Points3D, registration's target estimates (base, class g_hat)
     world/targets/estimate          Points3D, slice-matched estimates r (base, class r, labelled t0..)
     world/targets/truth             Points3D, the sim's true target positions (class sim truth)
+    world/review/focus              Points3D, two transparent corners of the region the 3D eye follows (body, then CT HV)
     plots/force/contact             Scalars, |F| in N: the peak of each 20 ms window, so no spike is decimated away
     plots/force/limit               Scalars, the force watchdog's limit
     plots/hv_search/area            Scalars, HV area per waypoint (px)
@@ -61,14 +63,15 @@ import cv2
 import numpy as np
 import rerun as rr
 import SimpleITK as sitk
+from pydantic import BaseModel
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import RgbdFrame, Rig, RobotTick, UsFrame
 from liverfsm.geometry import T_probe_from_image, apply
 from liverfsm.record import RunRecorder
 from liverfsm.states.recording_layout import (
-    CAMERA, CT_HV_BEFORE_COLOR, CT_HV_COLOR, FORCE_COLOR, H_US_COLOR, LIMIT_COLOR, PATH_COLOR, TARGET_CLASSES, TARGET_KINDS, TCP_COLOR, US,
-    body_region, legend_markdown, liver_blueprint, series_color,
+    CAMERA, CT_HV_BEFORE_COLOR, CT_HV_COLOR, FOCUS, FORCE_COLOR, H_US_COLOR, LIMIT_COLOR, PATH_COLOR, TARGET_CLASSES, TARGET_KINDS, TCP_COLOR, US,
+    body_region, focus_points, legend_markdown, liver_blueprint, placeholder_pinhole, series_color,
 )
 from liverfsm.watchdog import Monitor, Trip
 
@@ -79,6 +82,7 @@ TRAJECTORY_STEP_MM = 1.0
 TRAJECTORY_EVERY_S = 5.0  # the whole path is re-sent: not every flush
 MAX_POINTS = 20000
 US_PLANE_OFFSET_MM = 5.0  # pinhole apex this far off the image plane: a thin frame around the image
+US_FRAME_COLOR = (220, 220, 220)
 SCORE_SCALE = 40.0  # slice-match plot: plot units per unit of score (the offsets span about 20 mm)
 SCORE_FLOOR = 0.5  # ... and the score on its x axis line (the matches score 0.5 to 1; lower ones are drawn below it)
 
@@ -111,6 +115,7 @@ def us_pinhole(shape: tuple[int, int], spacing_mm: tuple[float, float], offset_m
         height=rows,
         image_plane_distance=offset_mm,
         line_width=0.5,
+        color=US_FRAME_COLOR,  # the plane's frame, light on the viewer's dark background
     )
 
 
@@ -251,6 +256,7 @@ class LiverRecording:
         self._force_limit_n: float | None = None
         self._score_axes = False
         self._body_mm: np.ndarray | None = None  # the body point the camera found: the skin, where the US plane starts
+        self._phase_spans_s: dict[str, tuple[float, float]] = {}  # first and last mission time of the HV search's and the centring's plots
         if not self.on:
             return
         r = recorder
@@ -262,6 +268,8 @@ class LiverRecording:
         r.log("world", rr.AnnotationContext(list(TARGET_CLASSES)), static=True)
         r.log(US, rr.AnnotationContext([BACKGROUND, HV_CLASS]), static=True)
         r.log(CAMERA, rr.AnnotationContext([BACKGROUND, BODY_CLASS]), static=True)
+        for parent in (US, CAMERA):  # the 3D view's 2D entities have a pinhole ancestor from the start (it draws nothing)
+            r.log(parent, placeholder_pinhole(), t_s=0.0)
         r.log("legend", rr.TextDocument(legend_markdown(), media_type=rr.MediaType.MARKDOWN), static=True)
         r.log("plots/force/contact", rr.SeriesLines(names="|F| peak per 20 ms (N)", colors=FORCE_COLOR, widths=1.5), static=True)
         r.log("plots/force/limit", rr.SeriesLines(names="force watchdog limit (N)", colors=LIMIT_COLOR, widths=2.0), static=True)
@@ -324,7 +332,19 @@ class LiverRecording:
         r.log(f"{CAMERA}/contact_px", rr.Points2D([uv], radii=4.0, colors=(0, 255, 0), labels=["body centroid"]), t_s=frame.t_s)
         r.log("world/contact/body_point", rr.Points3D([point_mm], radii=3.0, colors=(0, 255, 0), labels=["body centroid"]), t_s=frame.t_s)
         self._body_mm = np.asarray(point_mm, dtype=float)
-        r.send_blueprint(liver_blueprint(body_region(point_mm), self._force_limit_n))  # frame the body until registration
+        self._frame_region(body_region(point_mm), frame.t_s)  # the body until registration
+
+    def _frame_region(self, region: tuple[np.ndarray, np.ndarray], t_s: float | None = None) -> None:
+        """The 3D eye follows ``region`` from now on (FOCUS), at a distance that frames it (the re-sent blueprint)."""
+        r = self.recorder
+        assert r is not None
+        r.log(FOCUS, focus_points(*region), t_s=t_s)
+        r.send_blueprint(liver_blueprint(region, self._force_limit_n, self._phase_spans_s))
+
+    def _spanned(self, phase: str) -> None:
+        t = self.recorder.now()  # type: ignore[union-attr]
+        lo, hi = self._phase_spans_s.get(phase, (t, t))
+        self._phase_spans_s[phase] = (min(lo, t), max(hi, t))
 
     def contact(self, p0_mm: Sequence[float], force_n: float) -> None:
         if self.on:
@@ -336,6 +356,7 @@ class LiverRecording:
             r = self.recorder
             r.log("plots/hv_search/area", rr.Scalars(float(area_px)))  # type: ignore[union-attr]
             r.log("plots/hv_search/epsilon_0", rr.Scalars(float(epsilon_0_px)))  # type: ignore[union-attr]
+            self._spanned("hv_search")
 
     def centring(self, offset_px: float, tolerance_px: float) -> None:
         if self.on:
@@ -343,6 +364,7 @@ class LiverRecording:
             r.log("plots/centralize/offset_px", rr.Scalars(float(offset_px)))  # type: ignore[union-attr]
             r.log("plots/centralize/tolerance_px", rr.Scalars(float(tolerance_px)))  # type: ignore[union-attr]
             r.log("plots/centralize/tolerance_neg_px", rr.Scalars(-float(tolerance_px)))  # type: ignore[union-attr]
+            self._spanned("centralize")
 
     def label_confidence(self, confidence: float) -> None:
         """An auto-label's per-frame confidence (AutoLabel), beside the frame and its label."""
@@ -354,14 +376,15 @@ class LiverRecording:
             self.recorder.log("world/h_us", rr.Points3D(mask_points_mm(image), radii=0.35, colors=H_US_COLOR))  # type: ignore[union-attr]
 
     def registration(
-        self, result: Any, hv: sitk.Image, R_base_from_ct_prior: np.ndarray, targets_ct: np.ndarray | None, truth: Any = None, summary: dict[str, Any] | None = None
+        self, result: Any, hv: sitk.Image, R_base_from_ct_prior: np.ndarray, targets_ct: np.ndarray | None, summary: BaseModel | None = None
     ) -> None:
         """The CT HV in the base frame before (centroids + prior) and after registration, the targets per kind, the metrics.
 
         ``result`` is a :class:`liverfsm.vision.register.RegistrationResult`; "before" is the
         mapping its before-overlap is measured at (H' = H_US moved onto the CT centroid, prior
-        orientation only). ``summary`` is summary.json's registration section (its TRE and
-        probe-frame error on the sim). The 3D eye is re-framed on the CT HV in the base frame.
+        orientation only). ``summary`` is summary.json's registration section as stored (on the
+        sim the observer has added its TRE and probe-frame error). The 3D eye is re-framed on the
+        CT HV in the base frame.
         """
         if not self.on:
             return
@@ -380,13 +403,17 @@ class LiverRecording:
         if targets_ct is not None and len(targets_ct):
             r.log("world/ct/targets", target_points(targets_ct, "ct"))
             r.log("world/targets/g_hat", target_points(apply(result.T(), targets_ct), "g_hat"))
-            if truth is not None:
-                r.log("world/targets/truth", target_points(truth.ct_to_base(targets_ct), "truth"))
-        r.log("registration/metrics", rr.TextDocument(registration_markdown(result, summary), media_type=rr.MediaType.MARKDOWN))
+        section = summary.model_dump(mode="json", exclude_none=True) if summary is not None else None
+        r.log("registration/metrics", rr.TextDocument(registration_markdown(result, section), media_type=rr.MediaType.MARKDOWN))
         framed = apply(result.T(), points)  # the CT HV in the base frame, and the skin above it (the US plane)
         if self._body_mm is not None:
             framed = np.vstack([framed, self._body_mm + [0.0, 0.0, 10.0]])
-        r.send_blueprint(liver_blueprint((framed.min(axis=0), framed.max(axis=0)), self._force_limit_n))
+        self._frame_region((framed.min(axis=0), framed.max(axis=0)))
+
+    def true_targets(self, points_mm: np.ndarray) -> None:
+        """The sim's true target positions (base frame), logged by the run's truth observer."""
+        if self.on and len(points_mm):
+            self.recorder.log("world/targets/truth", target_points(np.asarray(points_mm, dtype=float), "truth"))  # type: ignore[union-attr]
 
     def slice_scores(self, index: int, abscissa_mm: Sequence[float], scores: Sequence[float], chosen_mm: float | None = None) -> None:
         """A target's slice-matching score curve (per offset in sweep mode, per sweep x in single mode) and the chosen abscissa.
@@ -429,7 +456,7 @@ def target_points(points_mm: np.ndarray, kind: str, labelled: bool = False) -> r
 
 
 def registration_markdown(result: Any, summary: dict[str, Any] | None) -> str:
-    """The registration tab: overlap before/after, quality, and (on the sim) TRE and probe-frame error."""
+    """The registration metrics panel: overlap before/after, quality, and (on the sim) TRE and probe-frame error."""
     b, a = result.before, result.after
     rows = [f"| {name} | {getattr(b, name):.3f} | {getattr(a, name):.3f} |" for name in type(b).model_fields]
     lines = [f"**{result.method}**, start yaw {result.start_yaw_deg:g} deg, quality {result.quality:.3f}, {result.iterations} it, {result.wall_time_s:.1f} s", ""]
