@@ -221,6 +221,17 @@ class SimArm:
             if self._slip.step(self.t_s - dt_s, push, tz, (x, y)) is not None:
                 self.forget_surface()
 
+    def sensor_drift(self) -> np.ndarray:
+        """(6,) the force/torque sensor's drift at the last advance (fx, fy, fz N; tx, ty, tz Nmm)."""
+        i = self._block_i - 1
+        return self._drift_base + (self._drift_cum[i] if i >= 0 else 0.0)
+
+    def set_sensor_drift(self, drift: np.ndarray) -> None:
+        """Put the sensor's drift where it was (a restored checkpoint); the walk goes on from there."""
+        delta = np.asarray(drift, dtype=float).reshape(6) - self.sensor_drift()
+        self._drift_base = self._drift_base + delta  # every later sample is _pre[i] + _drift_base
+        self._wrench = self._wrench + delta
+
     def forget_surface(self) -> None:
         """The body moved under the probe (a slip, a restored checkpoint): re-read the surface next tick."""
         self._cache = None

@@ -202,6 +202,24 @@ class SimRobot:
         self._zero3 = self._zero[:3]
         self._filtered = (self.arm._wrench[:3] - self._zero3).tolist()
 
+    def force_sensor_state(self) -> dict[str, list[float]]:
+        """The sensor's zero (the offset zero_force_sensor took) and its drift now, as a checkpoint keeps them.
+
+        Both are (fx, fy, fz N; tx, ty, tz Nmm). A controller keeps its zero across a restarted
+        program and the sensor's drift goes on, so a resumed run reads the zeroed force the run
+        it resumes read.
+        """
+        self._catch_up()
+        return {"zero": self._zero.tolist(), "drift": self.arm.sensor_drift().tolist()}
+
+    def restore_force_sensor(self, state: dict[str, list[float]]) -> None:
+        """Set the sensor's zero and drift from :meth:`force_sensor_state` (after the clock was put forward)."""
+        self._catch_up()
+        self.arm.set_sensor_drift(np.asarray(state["drift"], dtype=float))
+        self._zero = np.asarray(state["zero"], dtype=float).reshape(6).copy()
+        self._zero3 = self._zero[:3]
+        self._filtered = (self.arm._wrench[:3] - self._zero3).tolist()
+
     def stop(self) -> None:
         """Hold position now: a move in flight (on another thread) ends at its next tick."""
         self._stop_event.set()
