@@ -51,10 +51,9 @@ class SliceMatchParams(StateParams):
         "measured, a real d-mm error gains 0.005-0.012 per mm, the drift of a flat curve towards the search's far end 0.001-0.003)",
     )
     share_mm: float = Field(
-        10.0, ge=0, le=40,
-        description="sweep mode: a target whose g_hat_x lies this close to an earlier sweep's centre reuses its offset (10: inside the swept "
-        "stretch of S = 20 mm; the registration's error along x differs by at most d sin(theta) between targets d apart, 0.35 mm "
-        "for d = 10 mm and a 2-degree rotation error, a third of the 1 mm step)",
+        1.0, ge=0, le=40,
+        description="sweep mode: a target whose g_hat_x lies this close to an earlier sweep's centre reuses its offset (10 was tried: "
+        "one wrong sweep then moved half of a 100-target grid, default 98 -> 90 % at +-1 mm on bench seed 1; docs/evaluation-notes.md)",
     )
     search_mm: float = Field(20.0, ge=0, le=80, description="S: length of the sweep centred at g_hat_x")
     n_waypoints: int = Field(21, ge=1, le=201, description="n: waypoints over S (21 over 20 mm: 1 mm steps, as the authors)")
