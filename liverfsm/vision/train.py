@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from pydantic import BaseModel, ConfigDict, Field
 
-from liverfsm.vision.dataset import FovOf, Frames, load_frames, read_manifest
+from liverfsm.vision.dataset import FovOf, Frames, Manifest, load_frames, read_manifest
 from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
 from liverfsm.vision.scanner_augment import ScannerAugmentParams, scanner_augment
 from liverfsm.vision.segment import EpochRecord, Segmenter, SegmenterMeta
@@ -215,125 +215,188 @@ def train(
     """
     given = {k: v for k, v in (("epochs", epochs), ("seed", seed)) if v is not None}
     p = (params or TrainParams(model=model)).model_copy(update={"model": model, **given})
-    torch.set_num_threads(p.threads)
-    torch.manual_seed(p.seed)
-    torch.use_deterministic_algorithms(True, warn_only=True)
-    rng = np.random.default_rng(p.seed)
+    rng = _seed_everything(p)
     t_start = time.perf_counter()
 
     manifest = read_manifest(dataset_dir)
     frames_train, frames_val, split = _split_frames(dataset_dir, p, fov_of)
-    y_train = frames_train.full if model == "full" else frames_train.branch
-    y_val = frames_val.full if model == "full" else frames_val.branch
-    n_own = len(y_train)
+    n_own = len(_targets(frames_train, model))
     if p.twin_data is not None:
-        twin = read_manifest(p.twin_data)
-        twin_seeds = sorted({s.seed for s in twin.shards})
-        twin_train = load_frames(p.twin_data, p.input_rows, p.input_cols, seeds=twin_seeds[:-1] or twin_seeds, fov_of=fov_of)
-        frames_train = Frames(
-            images=np.concatenate([frames_train.images, twin_train.images]),
-            full=np.concatenate([frames_train.full, twin_train.full]),
-            branch=np.concatenate([frames_train.branch, twin_train.branch]),
-            portal=np.concatenate([frames_train.portal, twin_train.portal]),
-            seeds=np.concatenate([frames_train.seeds, twin_train.seeds]),
-            fov=np.concatenate([frames_train.fov, twin_train.fov]),
-        )
-        y_train = frames_train.full if model == "full" else frames_train.branch
-        split += f"; twin frames mixed in: {len(y_train) - n_own} from {p.twin_data} at a {p.twin_share:.0%} share of each epoch's draws"
+        frames_train, twin_note = _mix_in_twin(frames_train, p, fov_of)
+        split += twin_note
+    y_train, y_val = _targets(frames_train, model), _targets(frames_val, model)
 
+    net = _initial_net(p)
+    n_params = count_parameters(net)
+    if progress:
+        sys.stderr.write(f"training {model}: {len(y_train)} train frames, {len(y_val)} val frames ({split}), {n_params} params\n")
+    best, history, step_losses = _fit(net, p, frames_train, y_train, n_own, frames_val, y_val, rng, t_start, progress)
+
+    assert best.state is not None and best.metrics is not None
+    net.load_state_dict(best.state)
+    seconds = round(time.perf_counter() - t_start, 1)
+    pt, js = _write_model(out_dir, p, manifest, best, history, n_params, seconds, command)
+    return TrainResult(weights=pt, meta=js, val_metrics=best.metrics, epochs_run=len(history), seconds=seconds, n_params=n_params, step_losses=step_losses)
+
+
+def _seed_everything(p: TrainParams) -> np.random.Generator:
+    """Fix torch's threads, seed and determinism; return the numpy stream that draws and augments the batches."""
+    torch.set_num_threads(p.threads)
+    torch.manual_seed(p.seed)
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    return np.random.default_rng(p.seed)
+
+
+def _targets(frames: Frames, model: ModelName) -> np.ndarray:
+    """The masks ``model`` learns from ``frames``: full-vessel or branching-point."""
+    return frames.full if model == "full" else frames.branch
+
+
+def _mix_in_twin(frames_train: Frames, p: TrainParams, fov_of: FovOf | None) -> tuple[Frames, str]:
+    """Fine-tuning: the rig's training frames followed by those of ``p.twin_data``'s training
+    seeds (all but its last), and the note that the split's description gets."""
+    assert p.twin_data is not None
+    twin = read_manifest(p.twin_data)
+    twin_seeds = sorted({s.seed for s in twin.shards})
+    twin_train = load_frames(p.twin_data, p.input_rows, p.input_cols, seeds=twin_seeds[:-1] or twin_seeds, fov_of=fov_of)
+    mixed = Frames(**{k: np.concatenate([getattr(frames_train, k), getattr(twin_train, k)]) for k in Frames.model_fields})
+    n_twin = len(_targets(mixed, p.model)) - len(_targets(frames_train, p.model))
+    return mixed, f"; twin frames mixed in: {n_twin} from {p.twin_data} at a {p.twin_share:.0%} share of each epoch's draws"
+
+
+def _initial_net(p: TrainParams) -> UNet:
+    """A fresh U-Net (initialised from torch's seeded stream), loaded from ``p.init_weights`` when given."""
     net = UNet(p.unet)
     if p.init_weights is not None:
         # the branching-point model starts from the full-vessel one: it already knows what a
         # vessel looks like and only has to learn which of them are near the confluence
         net.load_state_dict(torch.load(p.init_weights, map_location="cpu", weights_only=True))
-    n_params = count_parameters(net)
-    opt = torch.optim.AdamW(net.parameters(), lr=p.lr, weight_decay=p.weight_decay)
-    n_draw = p.samples_per_epoch or len(y_train)
-    steps_per_epoch = int(np.ceil(n_draw / p.batch_size))
+    return net
+
+
+def _draw_probabilities(y_train: np.ndarray, n_own: int, p: TrainParams) -> np.ndarray:
+    """Per-frame draw probabilities (:func:`sampling_weights`); when twin frames follow the first
+    ``n_own`` (fine-tuning), each group gets its stated share of the draws."""
     draw_p = sampling_weights(y_train, p.min_positive_share)
-    if len(y_train) > n_own:  # fine-tuning with twin frames: each group its stated share of the draws
+    if len(y_train) > n_own:
         draw_p = np.concatenate([
             (1.0 - p.twin_share) * sampling_weights(y_train[:n_own], p.min_positive_share),
             p.twin_share * sampling_weights(y_train[n_own:], p.min_positive_share),
         ])
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=p.lr, total_steps=max(1, p.epochs * steps_per_epoch), pct_start=0.1)
+    return draw_p
 
-    best_dice, best_state, best_metrics, stale = -1.0, None, None, 0
+
+def _train_epoch(
+    net: UNet, opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LRScheduler, frames_train: Frames, y_train: np.ndarray,
+    order: np.ndarray, rng: np.random.Generator, p: TrainParams, epoch: int, progress: bool,
+) -> list[float]:
+    """One epoch of optimiser steps on augmented batches of the frames in ``order``; the loss of each step."""
+    net.train()
+    steps_per_epoch = int(np.ceil(len(order) / p.batch_size))
+    losses: list[float] = []
+    for b in range(steps_per_epoch):
+        idx = order[b * p.batch_size : (b + 1) * p.batch_size]
+        x, y = _batch_tensors(frames_train.images, y_train, idx, rng, p.augment, frames_train.fov)
+        opt.zero_grad(set_to_none=True)
+        loss = loss_fn(net(x), y, p.dice_loss_weight)
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+        if progress:
+            _progress_bar(epoch, p.epochs, b + 1, steps_per_epoch, float(np.mean(losses[-20:])))
+    return losses
+
+
+def _epoch_record(epoch: int, losses: list[float], m: OverlapMetrics, t_epoch: float) -> EpochRecord:
+    """The metadata file's line for one epoch (``t_epoch``: its start on the perf counter)."""
+    return EpochRecord(
+        epoch=epoch, train_loss=float(np.mean(losses)), val_precision=round(m.precision, 4), val_recall=round(m.recall, 4),
+        val_dice=round(m.dice, 4), seconds=round(time.perf_counter() - t_epoch, 1),
+    )
+
+
+class _BestEpoch:
+    """The weights and validation figures of the epoch with the best validation Dice so far,
+    and how many epochs have passed without a better one."""
+
+    def __init__(self) -> None:
+        self.dice = -1.0
+        self.state: dict[str, torch.Tensor] | None = None
+        self.metrics: OverlapMetrics | None = None
+        self.stale = 0
+
+    def offer(self, net: UNet, m: OverlapMetrics) -> None:
+        """Keep a copy of ``net``'s weights if ``m`` beats the best Dice; count a stale epoch otherwise."""
+        if m.dice > self.dice:
+            self.dice, self.metrics, self.stale = m.dice, m, 0
+            self.state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        else:
+            self.stale += 1
+
+
+def _stop_reason(best: _BestEpoch, t_start: float, p: TrainParams) -> str | None:
+    """Why training stops after this epoch (patience or the time budget), or None to go on."""
+    if best.stale >= p.patience:
+        return f"early stop: no better validation Dice for {p.patience} epochs\n"
+    if (time.perf_counter() - t_start) / 60.0 > p.max_minutes:
+        return f"stop: time budget of {p.max_minutes} min reached\n"
+    return None
+
+
+def _fit(
+    net: UNet, p: TrainParams, frames_train: Frames, y_train: np.ndarray, n_own: int, frames_val: Frames, y_val: np.ndarray,
+    rng: np.random.Generator, t_start: float, progress: bool,
+) -> tuple[_BestEpoch, list[EpochRecord], list[float]]:
+    """The training loop: AdamW under a one-cycle schedule, frames drawn by :func:`_draw_probabilities`
+    (or each once), validated after every epoch until the patience or the time budget runs out.
+
+    Returns the best epoch, every epoch's record and every optimiser step's loss.
+    """
+    opt = torch.optim.AdamW(net.parameters(), lr=p.lr, weight_decay=p.weight_decay)
+    n_draw = p.samples_per_epoch or len(y_train)
+    steps_per_epoch = int(np.ceil(n_draw / p.batch_size))
+    draw_p = _draw_probabilities(y_train, n_own, p)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=p.lr, total_steps=max(1, p.epochs * steps_per_epoch), pct_start=0.1)
+    best = _BestEpoch()
     history: list[EpochRecord] = []
     step_losses: list[float] = []
-    epochs_run = 0
-    if progress:
-        sys.stderr.write(f"training {model}: {len(y_train)} train frames, {len(y_val)} val frames ({split}), {n_params} params\n")
     for epoch in range(1, p.epochs + 1):
         t_epoch = time.perf_counter()
-        net.train()
         order = rng.choice(len(y_train), size=n_draw, replace=True, p=draw_p) if p.samples_per_epoch else rng.permutation(len(y_train))
-        losses = []
-        for b in range(steps_per_epoch):
-            idx = order[b * p.batch_size : (b + 1) * p.batch_size]
-            x, y = _batch_tensors(frames_train.images, y_train, idx, rng, p.augment, frames_train.fov)
-            opt.zero_grad(set_to_none=True)
-            loss = loss_fn(net(x), y, p.dice_loss_weight)
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(loss.item())
-            step_losses.append(losses[-1])
-            if progress:
-                _progress_bar(epoch, p.epochs, b + 1, steps_per_epoch, float(np.mean(losses[-20:])))
-        pred = predict_masks(net, frames_val.images)
-        m = overlap_metrics(pred, y_val)
-        epochs_run = epoch
-        rec = EpochRecord(
-            epoch=epoch,
-            train_loss=float(np.mean(losses)),
-            val_precision=round(m.precision, 4),
-            val_recall=round(m.recall, 4),
-            val_dice=round(m.dice, 4),
-            seconds=round(time.perf_counter() - t_epoch, 1),
-        )
+        losses = _train_epoch(net, opt, sched, frames_train, y_train, order, rng, p, epoch, progress)
+        step_losses.extend(losses)
+        m = overlap_metrics(predict_masks(net, frames_val.images), y_val)
+        rec = _epoch_record(epoch, losses, m, t_epoch)
         history.append(rec)
         if progress:
             sys.stderr.write(f"  val P {m.precision:.3f} R {m.recall:.3f} Dice {m.dice:.3f} ({rec.seconds:.0f} s)\n")
-        if m.dice > best_dice:
-            best_dice, best_metrics, stale = m.dice, m, 0
-            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-        else:
-            stale += 1
-        if stale >= p.patience:
+        best.offer(net, m)
+        stop = _stop_reason(best, t_start, p)
+        if stop is not None:
             if progress:
-                sys.stderr.write(f"early stop: no better validation Dice for {p.patience} epochs\n")
+                sys.stderr.write(stop)
             break
-        if (time.perf_counter() - t_start) / 60.0 > p.max_minutes:
-            if progress:
-                sys.stderr.write(f"stop: time budget of {p.max_minutes} min reached\n")
-            break
+    return best, history, step_losses
 
-    assert best_state is not None and best_metrics is not None
-    net.load_state_dict(best_state)
-    seconds = round(time.perf_counter() - t_start, 1)
+
+def _write_model(
+    out_dir: str | Path, p: TrainParams, manifest: Manifest, best: _BestEpoch, history: list[EpochRecord], n_params: int, seconds: float, command: str | None
+) -> tuple[Path, Path]:
+    """Write the best epoch's state_dict to ``<model>.pt`` and its :class:`SegmenterMeta` to ``<model>.json``."""
+    assert best.state is not None and best.metrics is not None
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    pt, js = out / f"{model}.pt", out / f"{model}.json"
-    torch.save(best_state, pt)
+    pt, js = out / f"{p.model}.pt", out / f"{p.model}.json"
+    torch.save(best.state, pt)
     meta = SegmenterMeta(
-        name=model,
-        unet=p.unet,
-        input_rows=p.input_rows,
-        input_cols=p.input_cols,
-        frame_rows=manifest.frame_rows,
-        frame_cols=manifest.frame_cols,
-        pixel_spacing_mm=manifest.pixel_spacing_mm,
-        data_manifest_hash=manifest.hash,
-        val_metrics=best_metrics,
-        n_params=n_params,
-        epochs_run=epochs_run,
-        train_seconds=seconds,
-        command=command if command is not None else shlex.join(sys.argv),
-        history=history,
+        name=p.model, unet=p.unet, input_rows=p.input_rows, input_cols=p.input_cols,
+        frame_rows=manifest.frame_rows, frame_cols=manifest.frame_cols, pixel_spacing_mm=manifest.pixel_spacing_mm, data_manifest_hash=manifest.hash,
+        val_metrics=best.metrics, n_params=n_params, epochs_run=len(history), train_seconds=seconds,
+        command=command if command is not None else shlex.join(sys.argv), history=history,
     )
     js.write_text(meta.model_dump_json(indent=2))
-    return TrainResult(weights=pt, meta=js, val_metrics=best_metrics, epochs_run=epochs_run, seconds=seconds, n_params=n_params, step_losses=step_losses)
+    return pt, js
 
 
 class EvalReport(BaseModel):

@@ -62,10 +62,28 @@ def stack_masks(
     A convex probe's ``fan`` is kept in the image's metadata (:func:`fan_of`): the volume's
     field of view is the fan swept along the sweep, not its bounding box.
     """
+    m, P = _frames_and_poses(masks, poses)
+    _check_one_orientation(P, angle_tol_deg)
+    axis, step = _sweep_axis_and_step(P, spacing_tol, line_tol_mm)
+    origin, a_col, a_row = _image_plane(P[0], (m.shape[1], m.shape[2]), spacing_mm, axis, angle_tol_deg)
+
+    image = sitk.GetImageFromArray((m != 0).astype(np.uint8))
+    s_row, s_col = spacing_mm
+    image.SetSpacing((float(s_col), float(s_row), step))
+    image.SetOrigin(tuple(float(v) for v in origin))
+    direction = np.stack([a_col, a_row, axis], axis=1)
+    image.SetDirection(tuple(float(v) for v in direction.ravel()))
+    if fan is not None:
+        image.SetMetaData(FAN_METADATA_KEY, fan.model_dump_json())
+    return image
+
+
+def _frames_and_poses(masks: np.ndarray, poses: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """``masks`` as an (n, rows, cols) array and ``poses`` as (n, 4, 4); at least two of each, as many poses as masks."""
     m = np.asarray(masks)
     if m.ndim != 3:
         raise ValueError(f"masks must be (n, rows, cols), got shape {m.shape}")
-    n, rows, cols = m.shape
+    n = m.shape[0]
     if len(poses) != n:
         raise ValueError(f"{n} masks but {len(poses)} poses")
     if n < 2:
@@ -73,14 +91,23 @@ def stack_masks(
     P = np.asarray([np.asarray(T, dtype=float) for T in poses])
     if P.shape != (n, 4, 4):
         raise ValueError("poses must be 4x4 matrices")
+    return m, P
 
+
+def _check_one_orientation(P: np.ndarray, angle_tol_deg: float) -> None:
+    """Every pose's rotation within ``angle_tol_deg`` of the first's (the sweep keeps one probe orientation)."""
     R0 = P[0, :3, :3]
-    for i in range(1, n):
+    for i in range(1, len(P)):
         cos = np.clip((np.trace(R0.T @ P[i, :3, :3]) - 1.0) / 2.0, -1.0, 1.0)
         angle = np.degrees(np.arccos(cos))
         if angle > angle_tol_deg:
             raise ValueError(f"frame {i} orientation differs from frame 0 by {angle:.2f} deg (> {angle_tol_deg})")
 
+
+def _sweep_axis_and_step(P: np.ndarray, spacing_tol: float, line_tol_mm: float) -> tuple[np.ndarray, float]:
+    """Unit direction from the first to the last probe position and the slice spacing ``L / (n - 1)``;
+    refuses positions that are not equally spaced (relative ``spacing_tol``) on one straight line
+    (``line_tol_mm``)."""
     w = P[:, :3, 3]
     sweep = w[-1] - w[0]
     length = float(np.linalg.norm(sweep))
@@ -89,7 +116,7 @@ def stack_masks(
     axis = sweep / length
     steps = np.diff(w, axis=0)
     along = steps @ axis
-    step = length / (n - 1)
+    step = length / (len(P) - 1)
     if np.any(np.abs(along - step) > spacing_tol * step):
         worst = int(np.argmax(np.abs(along - step)))
         raise ValueError(
@@ -99,8 +126,16 @@ def stack_masks(
     off_line = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
     if off_line.max() > line_tol_mm:
         raise ValueError(f"waypoints not colinear: frame {int(off_line.argmax())} is {off_line.max():.3f} mm off the line")
+    return axis, step
 
-    T_base_from_image = P[0] @ T_probe_from_image((rows, cols), spacing_mm)
+
+def _image_plane(
+    T_base_from_probe0: np.ndarray, shape: tuple[int, int], spacing_mm: tuple[float, float], axis: np.ndarray, angle_tol_deg: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Origin and unit column and row axes (base frame) of the first frame's image, from
+    :func:`T_probe_from_image` (origin half the image width to the side of ``w0``: Algorithm 3 line 8); refuses a sweep ``axis`` more than
+    ``angle_tol_deg`` off the image-plane normal."""
+    T_base_from_image = T_base_from_probe0 @ T_probe_from_image(shape, spacing_mm)
     a_col = _unit(T_base_from_image[:3, 0])
     a_row = _unit(T_base_from_image[:3, 1])
     normal = np.cross(a_col, a_row)
@@ -110,16 +145,7 @@ def stack_masks(
             f"sweep direction is {tilt:.2f} deg off the image-plane normal (> {angle_tol_deg}); "
             "sweep along the probe's slice normal"
         )
-
-    image = sitk.GetImageFromArray((m != 0).astype(np.uint8))
-    s_row, s_col = spacing_mm
-    image.SetSpacing((float(s_col), float(s_row), step))
-    image.SetOrigin(tuple(float(v) for v in T_base_from_image[:3, 3]))
-    direction = np.stack([a_col, a_row, axis], axis=1)
-    image.SetDirection(tuple(float(v) for v in direction.ravel()))
-    if fan is not None:
-        image.SetMetaData(FAN_METADATA_KEY, fan.model_dump_json())
-    return image
+    return T_base_from_image[:3, 3], a_col, a_row
 
 
 def fan_of(image: sitk.Image) -> FanGeometry | None:
