@@ -15,8 +15,8 @@ that fits all frames best is the registration's local error along x
 sweep's offset is kept only when it clearly beats offset 0 away from the search's edge, and
 only where the annotation covers every CT plane compared (the IVC's annotated stretch);
 otherwise the registration's g_hat_x stands. Targets within ``share_mm`` of an earlier
-sweep's centre reuse its offset. The sweeps are visited in the order of
-:func:`liverfsm.states.path_order.visit_order` (the estimates keep the targets' order).
+sweep's centre reuse its offset. The sweeps are visited up the line in the order of
+:func:`liverfsm.states.path_order.sweep_order` (the estimates keep the targets' order).
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ from pydantic import BaseModel, Field
 from liverfsm.context import Context
 from liverfsm.geometry import apply, invert, probe_down_pose
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, rig_of, settled_frame
-from liverfsm.states.path_order import visit_order
+from liverfsm.states.motion import BodyMoves, MotionParams, rig_of, settled_frame
+from liverfsm.states.path_order import sweep_order
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.omia import OmiaMatcher, resample_mask
 from liverfsm.vision.segment import make_segmenter, segment_frame
@@ -51,10 +51,9 @@ class SliceMatchParams(StateParams):
         "measured, a real d-mm error gains 0.005-0.012 per mm, the drift of a flat curve towards the search's far end 0.001-0.003)",
     )
     share_mm: float = Field(
-        10.0, ge=0, le=40,
-        description="sweep mode: a target whose g_hat_x lies this close to an earlier sweep's centre reuses its offset (10: inside the swept "
-        "stretch of S = 20 mm; the registration's error along x differs by at most d sin(theta) between targets d apart, 0.35 mm "
-        "for d = 10 mm and a 2-degree rotation error, a third of the 1 mm step)",
+        1.0, ge=0, le=40,
+        description="sweep mode: a target whose g_hat_x lies this close to an earlier sweep's centre reuses its offset (10 was tried: "
+        "one wrong sweep then moved half of a 100-target grid, default 98 -> 90 % at +-1 mm on bench seed 1; docs/evaluation-notes.md)",
     )
     search_mm: float = Field(20.0, ge=0, le=80, description="S: length of the sweep centred at g_hat_x")
     n_waypoints: int = Field(21, ge=1, le=201, description="n: waypoints over S (21 over 20 mm: 1 mm steps, as the authors)")
@@ -116,8 +115,7 @@ class SliceMatch(State):
         matches: dict[tuple[float, ...], SweepMatch] = {}
         moves = BodyMoves(ctx, p.motion)
         targets = np.asarray(ctx.get("targets"), dtype=float).reshape(-1, 3)
-        sweep_at = np.column_stack([apply(T, targets)[:, 0], np.full(len(targets), p_branch[1])])
-        for i in visit_order(probe_position(rig)[:2], sweep_at, p.motion.max_slide_mm):
+        for i in sweep_order(apply(T, targets)[:, 0]):
             g = targets[i]
             g_hat = apply(T, g)
             xs, key = self._waypoints(p, g_hat, list(sweeps))
