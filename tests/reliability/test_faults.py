@@ -44,7 +44,7 @@ class Case:
 
 CASES = [
     Case("force_spike@Contact", ["--fault", "force_spike@Contact+2"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
-    Case("force_spike@HVSearch", ["--fault", "force_spike@HVSearch"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
+    Case("force_spike@HVSearch", ["--fault", "force_spike@HVSearch+2"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
     Case("force_spike@Centralize", ["--fault", "force_spike@Centralize"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
     Case("force_spike@Acquire", ["--fault", "force_spike@Acquire+1"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
     Case("protective_stop@Acquire", ["--fault", "protective_stop@Acquire+1"], "protective stop"),
