@@ -1,6 +1,9 @@
 # The soak test's short sim mission: touch down, one frame through HVSearch, lift.
 mission: {name: soak}
 drivers: {backend: sim, seed: 0}
+inputs:  # HVSearch declares it reads the CT (its CT-informed start); this mission starts at the contact point
+  ct: {backend: true}
+  hv_label: {backend: true}
 watchdogs:
   - monitor: force_limit
     params: {max_force_n: 35}
@@ -14,7 +17,7 @@ states:
   Look:
     plugin: hv_search
     timeout_s: 60
-    params: {extent_lr_mm: 0, extent_is_mm: 0, segmenter: classical}
+    params: {extent_lr_mm: 0, extent_is_mm: 0, segmenter: classical, start: contact}
     on: {found: Lift, not_found: Lift}
   Lift:
     plugin: safe_retract
