@@ -114,8 +114,11 @@ def test_a_drop_during_a_force_held_move_ends_in_the_safe_state_within_a_second(
     files = write_bench_files(tmp_path / "bench")
     fake = fake_factory("--seed", str(SEED), "--profile", PROFILE)
     delays = [0.5 * k / N_RUNS for k in range(N_RUNS)]  # where in the state's first half second the drop is armed
+    # HVSearch's CT-informed start finds the confluence at its first waypoint, often before a drop armed
+    # in its first half second lands: walk the authors' waypoints so the state stays in force-held moves
+    walk = ["--set", "states.HVSearch.params.start=contact"] if state == "HVSearch" else []
     first = run_with_drop(
-        fake, [str(MISSION), "--autonomy", "full", *hil_args(fake.host, files)], tmp_path / "run00", state, delays[0], PREFIX_TIMEOUT_S[state]
+        fake, [str(MISSION), "--autonomy", "full", *walk, *hil_args(fake.host, files)], tmp_path / "run00", state, delays[0], PREFIX_TIMEOUT_S[state]
     )
     runs = [first]
     check_ended_in_the_safe_state(first, state)
