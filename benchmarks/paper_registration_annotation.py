@@ -46,7 +46,7 @@ def main() -> None:
     for seed in args.seeds:
         trial = args.out / "trials" / f"seed_{seed:04d}"
         h_us = load_values(trial / "prefix" / "checkpoint")["h_us"]
-        world = make_sim_rig(SimSettings(seed=seed, profile=args.profile), CancelScope(), None).truth.world
+        world = make_sim_rig(SimSettings(seed=seed, profile=args.profile), CancelScope(), None).world
         hv = hv_volume_from_labels(world.phantom.hv_label_image())
         conf_ct = apply(world.phantom.T_ct_from_phantom, np.asarray(world.phantom.confluence_mm))
         grid = np.loadtxt(trial / "targets.csv", delimiter=",")

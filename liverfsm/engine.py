@@ -196,9 +196,8 @@ class Engine:
 
     def _record_settings_used(self, resources: Resources) -> None:
         """summary.json's backend options with the values the backend resolved (the sim's seed and
-        profile also when the command line gave none); resources may be duck-typed: optional hook."""
-        used = getattr(resources, "settings_used", None)
-        settings = used() if callable(used) else {}
+        profile also when the command line gave none; ``Resources.settings_used``, empty by default)."""
+        settings = resources.settings_used()
         if settings:
             self.summary.backend_options = {**self.summary.backend_options, **settings}
 

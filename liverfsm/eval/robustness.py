@@ -51,14 +51,11 @@ def load_acquisition(trial_dir: Path, seed: int, profile: str) -> Acquisition:
     from liverfsm.cancel import CancelScope
     from liverfsm.context import load_values
     from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
-    from liverfsm.drivers.sim.truth import TwinTruth
     from liverfsm.geometry import centroid_mm
     from liverfsm.vision.volume import hv_volume_from_labels
 
     h_us = load_values(trial_dir / "prefix" / "checkpoint", allowed={"h_us"})["h_us"]
-    truth = make_sim_rig(SimSettings(seed=seed, profile=profile), CancelScope(), None).truth
-    assert isinstance(truth, TwinTruth), "the twin's rig has the twin's truth"
-    world = truth.world
+    world = make_sim_rig(SimSettings(seed=seed, profile=profile), CancelScope(), None).world
     targets = np.loadtxt(trial_dir / "targets.csv", delimiter=",").reshape(-1, 3)
     true_mm = world.ct_to_base(targets)
     return Acquisition(

@@ -104,7 +104,7 @@ def _true_confluence_base_mm(seed: int) -> np.ndarray:
     from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
     from liverfsm.geometry import apply
 
-    world = make_sim_rig(SimSettings(seed=seed, profile="bench"), CancelScope(), None).truth.world
+    world = make_sim_rig(SimSettings(seed=seed, profile="bench"), CancelScope(), None).world
     return world.ct_to_base(apply(world.phantom.T_ct_from_phantom, np.asarray(world.phantom.confluence_mm))[None])[0]
 
 
