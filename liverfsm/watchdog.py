@@ -97,9 +97,23 @@ class Watchdogs:
         return min(found) if found else None
 
     def tick(self, sample: Any) -> Trip | None:
-        """Hand one sample to the listeners, then evaluate every monitor; return the first trip (after cancelling)."""
+        """Hand one sample to the listeners, then evaluate every monitor; return the first trip (after cancelling).
+
+        A listener that raises cannot keep the monitors from this tick: they run first, a trip wins,
+        and the listener's error is raised after them otherwise.
+        """
+        failed: Exception | None = None
         for listener in self._listeners:
-            listener(sample)
+            try:
+                listener(sample)
+            except Exception as exc:  # noqa: BLE001 - re-raised below, after the monitors
+                failed = failed or exc
+        trip = self._check_monitors(sample)
+        if trip is None and failed is not None:
+            raise failed
+        return trip
+
+    def _check_monitors(self, sample: Any) -> Trip | None:
         for monitor in self.monitors:
             trip = monitor.check(sample)
             if trip is None:

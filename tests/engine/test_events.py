@@ -150,6 +150,21 @@ def test_listeners_hear_every_tick_before_the_monitors_and_never_trip() -> None:
     assert [m.name for m in watchdogs.monitors] == ["mission_force", "cap"]  # no listener among the monitors
 
 
+def test_a_failing_listener_cannot_keep_the_monitors_from_a_tick() -> None:
+    def broken(sample: RobotTick) -> None:
+        raise RuntimeError("telemetry broke")
+
+    scope = CancelScope()
+    watchdogs = Watchdogs([ForceLimit("mission_force", ForceLimitParams(max_force_n=30.0))], scope)
+    watchdogs.listen(broken)
+    trip = watchdogs.tick(_tick(0.0, 31.0))  # the over-limit tick still trips and cancels
+    assert trip is not None and trip.monitor == "mission_force" and scope.is_cancelled()
+    quiet = Watchdogs([ForceLimit("mission_force", ForceLimitParams(max_force_n=30.0))], CancelScope())
+    quiet.listen(broken)
+    with pytest.raises(RuntimeError, match="telemetry broke"):  # below the limit the listener's error surfaces
+        quiet.tick(_tick(0.0, 10.0))
+
+
 def test_events_jsonl_still_numbers_every_event(tmp_path: Path) -> None:
     run_in_process(write_mission(tmp_path, BODY), tmp_path / "run", record=False)
     events = read_events(tmp_path / "run")
