@@ -70,6 +70,7 @@ class ScoredTarget(TargetResult):
         None, description="|g_hat - p as the calibrated probe sees it|: without the probe's calibration error, which imaging cancels"
     )
     true_plane_distance_mm: list[float] = Field(default_factory=list, description="per image (frame_t_s order): its true plane's distance from the target")
+    true_in_view: list[bool] = Field(default_factory=list, description="per image (frame_t_s order): the target projects inside the image and its fan")
     best_plane_distance_mm: float | None = None
     found: bool | None = Field(None, description=f"an image plane within {FOUND_WITHIN_MM} mm of the target, target in view")
 
@@ -121,11 +122,12 @@ def score_target(truth: Truth, target: TargetResult, frames: list[FrameTruth]) -
     truth_mm = np.asarray(truth.ct_to_base(np.asarray(target.ct_mm)[None], at_s=target.started_s))[0]
     r, g_hat = np.asarray(target.estimate_mm), np.asarray(target.g_hat_mm)
     seen = truth.seen_by_probe(truth_mm[None], at_s=frames[-1].now_s if frames else target.started_s)[0]
-    distances, found = [], False
+    distances, in_view = [], []
     for f in frames:
         d, inside = plane_distance_mm(f.T_true, truth_mm, f.shape, f.spacing_mm, f.fan)
         distances.append(d)
-        found = found or (d <= FOUND_WITHIN_MM and inside)
+        in_view.append(inside)
+    found = any(d <= FOUND_WITHIN_MM and inside for d, inside in zip(distances, in_view))
     return ScoredTarget(
         **dict(target),
         truth_mm=truth_mm.tolist(),
@@ -134,6 +136,7 @@ def score_target(truth: Truth, target: TargetResult, frames: list[FrameTruth]) -
         registration_error_mm=float(np.linalg.norm(g_hat - truth_mm)),
         registration_error_probe_mm=float(np.linalg.norm(g_hat - seen)),
         true_plane_distance_mm=distances,
+        true_in_view=in_view,
         best_plane_distance_mm=min(distances) if distances else None,
         found=found,
     )

@@ -26,7 +26,6 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from pydantic import BaseModel, Field
 
@@ -36,7 +35,7 @@ from liverfsm.engine import CHECKPOINT_DIR, Engine, RunResult
 from liverfsm.eval.methods import METHODS, REGISTRATIONS, registrations_for
 from liverfsm.eval.segmentation import SegmentationScores, score_segmentation
 from liverfsm.eval.success import EPS_CURVE_MM, success_curve
-from liverfsm.drivers.sim.scores import ScoredRegistration, ScoredTarget, plane_distance_mm
+from liverfsm.drivers.sim.scores import ScoredRegistration, ScoredTarget
 from liverfsm.mission import load_mission
 from liverfsm.record import Summary
 from liverfsm.states.transfer_log import TransferSection
@@ -56,7 +55,7 @@ TIMEOUTS = [f"states.{name}.timeout_s={s}" for name, s in (("Register", 3600), (
 # sensor drifts with that clock: the frames after it, and so the numbers, would depend on the
 # machine's load. The evaluation keeps mission time to motion and frames; wall time is reported.
 DETERMINISTIC = ["drivers.count_computation=false"]
-EVAL_VERSION = 7  # bump when a change here alters the numbers: cached trials of another version rerun
+EVAL_VERSION = 8  # bump when a change here alters the numbers: cached trials of another version rerun
 
 
 def stop_after(state: str, continue_at: str) -> list[str]:
@@ -298,25 +297,20 @@ def _registration_scores(variant: str, summary: Summary, ok: bool) -> Registrati
 
 
 def _target_scores(method: str, run_dir: Path, summary: Summary, ok: bool, n: int) -> TargetScores:
-    """Per target: the true plane distance of the frame at r_x and whether it is in view (poses.json)."""
+    """Per target: the true plane distance of the image at r_x (the one nearest offset 0 in its
+    poses.json) and whether the target was in that image's view, fan included (the truth observer's)."""
     if not ok or not summary.targets:
         return _missed(method, n)
     scores = []
-    spacing = _spacing(summary)
     for t in (ScoredTarget.model_validate(doc) for doc in summary.targets):
-        folder = run_dir / "images" / f"target_{t.index:03d}"
-        poses = json.loads((folder / "poses.json").read_text())
+        poses = json.loads((run_dir / "images" / f"target_{t.index:03d}" / "poses.json").read_text())
         k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"]))
-        centre = poses[k]
-        image = cv2.imread(str(folder / centre["png"]), cv2.IMREAD_UNCHANGED)
-        assert image is not None, f"{folder / centre['png']} does not read"
-        shape = image.shape[:2]
-        _, inside = plane_distance_mm(np.asarray(centre["T_base_from_probe"]), np.asarray(t.truth_mm), shape, spacing)
+        scored = k < len(t.true_plane_distance_mm) and k < len(t.true_in_view)
         scores.append(
             TargetScore(
                 index=t.index,
-                plane_distance_mm=t.true_plane_distance_mm[k] if k < len(t.true_plane_distance_mm) else None,
-                inside=inside,
+                plane_distance_mm=t.true_plane_distance_mm[k] if scored else None,
+                inside=t.true_in_view[k] if scored else False,
                 plane_error_mm=t.plane_error_mm,
                 registration_error_mm=t.registration_error_mm,
                 registration_error_probe_mm=t.registration_error_probe_mm,
@@ -330,13 +324,6 @@ def _target_scores(method: str, run_dir: Path, summary: Summary, ok: bool, n: in
         targets=scores,
         wall_s=float(summary.wall_s or 0.0),
     )
-
-
-def _spacing(summary: Summary) -> tuple[float, float]:
-    """The probe's pixel spacing (the sim profile's ultrasound settings)."""
-    from liverfsm.drivers.sim.profiles import ultrasound_params_for
-
-    return tuple(float(v) for v in ultrasound_params_for(summary.backend_options.get("profile") or "bench").spacing_mm)  # type: ignore[return-value]
 
 
 def finite(values: list[float | None]) -> list[float]:

@@ -17,6 +17,7 @@ from liverfsm.cancel import CancelScope
 from liverfsm.clock import VirtualClock
 from liverfsm.context import Context
 from liverfsm.drivers.base import Calibration, Rig, UsFrame
+from liverfsm.fan import FanGeometry
 from liverfsm.drivers.sim.scores import FOUND_WITHIN_MM, ScoredRetract, ScoredTarget
 from liverfsm.drivers.sim.truth_observer import TruthObserver
 from liverfsm.geometry import make_T
@@ -77,10 +78,11 @@ class StubProbe:
 
     def __init__(self, clock: VirtualClock, truth: StubTruth) -> None:
         self.clock, self.truth = clock, truth
+        self.fan: FanGeometry | None = None  # a linear probe's frame unless the test sets a convex one's fan
 
     def frame(self, newer_than_s: float | None = None) -> UsFrame:
         self.clock.sleep(0.05)
-        return UsFrame(image=np.zeros(SHAPE, np.uint8), spacing_mm=SPACING, t_s=self.clock.now(), T_base_from_probe=self.truth.pose.copy())
+        return UsFrame(image=np.zeros(SHAPE, np.uint8), spacing_mm=SPACING, t_s=self.clock.now(), T_base_from_probe=self.truth.pose.copy(), fan=self.fan)
 
 
 def observed_run(values: dict | None = None) -> tuple[Context, Rig, StubTruth, Observers]:
@@ -122,6 +124,7 @@ def test_image_targets_are_scored_against_the_truth_of_their_moment() -> None:
     assert a.registration_error_mm == pytest.approx(1.0)
     assert a.registration_error_probe_mm == pytest.approx(math.hypot(1.0, 0.5))  # seen 0.5 mm to the side
     assert a.true_plane_distance_mm == pytest.approx([0.3]) and a.best_plane_distance_mm == pytest.approx(0.3) and a.found is True
+    assert a.true_in_view == [True] and b.true_in_view == [True, True]
     assert b.true_plane_distance_mm == pytest.approx([0.8, 1.0]) and b.best_plane_distance_mm == pytest.approx(0.8)
     assert b.found is False and FOUND_WITHIN_MM == 0.5
     assert b.error_mm == pytest.approx(0.0) and b.registration_error_mm == pytest.approx(0.0)
@@ -135,6 +138,24 @@ def test_a_target_out_of_view_is_not_found_however_close_its_plane() -> None:
     t.frame_t_s.append(rig.probe.frame().t_s)
     (scored,) = ctx.report("targets", [t])
     assert scored.true_plane_distance_mm == pytest.approx([0.1]) and scored.found is False
+    assert scored.true_in_view == [False]
+
+
+def test_a_target_in_the_frame_but_outside_the_fan_is_not_in_view() -> None:
+    """A convex probe's frame is black outside its fan: a target 11 mm to the side at 2 mm depth
+    lies in the 24 mm wide frame but outside a 60 degree fan from a 10 mm radius (half-width
+    there 12 tan 30 = 6.9 mm); the same target on the centre line is in view."""
+    ctx, rig, truth, observers = observed_run()
+    rig.probe.inner.fan = FanGeometry(radius_mm=10.0, angle_deg=60.0, depth_mm=30.0)  # type: ignore[attr-defined]  # the tapped stub probe
+    observers.state_entered(ctx, StateVisit("Image", Image))
+    found = []
+    for y_mm in (11.0, 0.0):
+        t = TargetResult(index=0, ct_mm=[0.0, y_mm, 52.0], estimate_mm=[10.0, y_mm, 52.0], g_hat_mm=[10.0, y_mm, 52.0], images=1, started_s=0.0)
+        truth.pose = probe_at(10.1, z_mm=50.0)
+        t.frame_t_s.append(rig.probe.frame().t_s)
+        (scored,) = ctx.report("targets", [t])
+        found.append((scored.true_in_view, scored.found))
+    assert found == [([False], False), ([True], True)]
 
 
 def test_retract_clearance_is_the_true_tip_above_the_body_or_the_table() -> None:
