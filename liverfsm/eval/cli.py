@@ -113,6 +113,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
         command=_command(args) if args.doc else None,
         **executor_options(args),
     )
-    results = run_evaluation(config)
+    try:
+        results = run_evaluation(config)
+    except KeyboardInterrupt:
+        print(f"\nliverfsm eval: interrupted; the trials that finished are cached in {config.out}: the same command resumes from them", file=sys.stderr)
+        raise
     print(f"wrote {config.out / 'results.json'} and {config.out / 'report.md'} ({results.wall_s:.0f} s)")
     return 0

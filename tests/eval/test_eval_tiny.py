@@ -95,3 +95,26 @@ def test_eps_derivation_matches_a_real_sweep(tiny: tuple[EvalConfig, Path]) -> N
     derived = [found_at(t["plane_distance_mm"], t["inside"], 3.0) for t in doc["targets"]["default"]["targets"]]
     real = [bool(t["found"]) for t in summary.targets]
     assert real == derived
+
+
+def test_ctrl_c_stops_the_evaluation_and_says_how_to_resume(tmp_path: Path) -> None:
+    """Ctrl-C during a trial: the command exits 130 within seconds and says where the cache is."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "liverfsm", "eval", "--experiments", "targets", "--target-trials", "1", "--targets", "4",
+           "--methods", "no_slice_match", "--profile", "ideal", "--workers", "1", "--no-plots", "--out", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / "trials").exists() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(3.0)  # inside the trial's mission
+    proc.send_signal(signal.SIGINT)
+    sent = time.monotonic()
+    output, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 130, output[-2000:]
+    assert time.monotonic() - sent < 30.0
+    assert f"interrupted; the trials that finished are cached in {out}" in output
