@@ -429,9 +429,24 @@ def build_parser() -> argparse.ArgumentParser:
     for ep in command_entry_points():
         try:
             ep.load()(sub)
+        except ImportError as exc:  # an extra not installed: say so when the command is used, not at every start
+            _add_unavailable_command(sub, ep.name, exc)
         except Exception as exc:  # a broken add-on must not break the core commands
             print(f"liverfsm: command {ep.name!r} unavailable: {exc}", file=sys.stderr)
     return parser
+
+
+def _add_unavailable_command(sub: argparse._SubParsersAction, name: str, exc: ImportError) -> None:
+    """A command whose optional packages are missing: listed, and explained when invoked."""
+    reason = f"needs a package this install lacks ({exc}): ./install.sh, or pip install 'liverfsm[all]'"
+    p = sub.add_parser(name, help=f"(unavailable: {reason})", add_help=False, prefix_chars="\x1f")  # every argument is "rest"
+    p.add_argument("rest", nargs="*")
+
+    def unavailable(args: argparse.Namespace) -> int:
+        print(f"liverfsm {name}: {reason}", file=sys.stderr)
+        return EXIT_FAILURE
+
+    p.set_defaults(func=unavailable)
 
 
 def _exit_past_abandoned_states(code: int) -> None:

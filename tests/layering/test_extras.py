@@ -91,3 +91,13 @@ def test_the_engine_demo_runs_on_the_core_alone(tmp_path: Path):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert json.loads((out / "summary.json").read_text())["outcome"] == "success"
+    assert "unavailable" not in proc.stderr, proc.stderr  # the missing extras' commands stay quiet until used
+
+
+def test_a_command_of_a_missing_extra_says_what_to_install():
+    blocked = sorted(m for m, dist in PROVIDER.items() if dist not in installed_with(None))
+    run = BLOCKER.replace("for module in sys.argv[2:]:\n    importlib.import_module(module)\n", "")
+    run += "from liverfsm.cli import main\nsys.exit(main(sys.argv[2:]))\n"
+    proc = subprocess.run([sys.executable, "-c", run, ",".join(blocked), "train", "--epochs", "1"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "liverfsm train: needs a package this install lacks" in proc.stderr and "liverfsm[all]" in proc.stderr, proc.stderr
