@@ -1,0 +1,98 @@
+"""Contact on a stub rig: the twin's arm over a flat elliptic slab, a camera that sees its top.
+
+The camera looks straight down at a body-coloured ellipse (the slab's top, 100 mm above a
+grey table); a fronto-parallel ellipse images as an ellipse whose centroid is the image of
+its centre, so the body point must be the slab's centre at its top height. The touch-down
+must end where the tissue law puts 20 N: the top less the depth of F = k1 d + k2 d^2.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from liverfsm.drivers.base import Calibration
+from liverfsm.geometry import probe_down_pose
+from liverfsm.states.contact import Contact, ContactPoint, ContactParams, body_mask
+from liverfsm.states.body_surface import BodySurface
+
+from tests.states.stub_rig import EllipticSlab, press_depth_mm, run_state, stub_rig
+
+CAMERA_AT = (430.0, 0.0, 500.0)  # Contact's default camera view: the probe starts there
+
+
+def contact_on(slab: EllipticSlab | None, camera_body: EllipticSlab | None = None, **params: object):
+    stub = stub_rig(slab, CAMERA_AT, camera_body=camera_body)
+    outcome, ctx = run_state(Contact("Contact", ContactParams(**params)), stub)  # type: ignore[arg-type]
+    return outcome, ctx, stub
+
+
+def test_contact_finds_the_slab_centre_and_touches_down_on_its_top_at_the_target_force() -> None:
+    slab = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.0, 80.0))
+    outcome, ctx, stub = contact_on(slab)
+    assert outcome == "done"
+    c: ContactPoint = ctx.get("contact")
+    # the body point: the ellipse's centre on the top, deprojected from the depth
+    assert np.linalg.norm(np.subtract(c.body_point_mm, [460.0, 40.0, 100.0])) < 0.2
+    # as many body pixels as the ellipse's image has: pi a b (f / depth)^2, depth = top below the camera
+    k = stub.camera.intrinsics
+    camera_z = (probe_down_pose(np.array(CAMERA_AT)) @ Calibration().T_tcp_from_camera())[2, 3]  # 111.3 mm above the tip
+    expected_px = np.pi * 120.0 * 80.0 * k.fx * k.fy / (camera_z - 100.0) ** 2
+    assert c.body_pixels == pytest.approx(expected_px, rel=0.02)
+    # the touch-down: straight below the body point, pressed to 20 N, the tip 4 mm into the top
+    assert c.force_n == pytest.approx(20.0, abs=0.5)
+    assert c.p0_mm[:2] == pytest.approx(c.body_point_mm[:2], abs=1e-6)
+    assert c.surface_z_mm == pytest.approx(100.0 - press_depth_mm(c.force_n), abs=0.05)
+    assert stub.arm.contact_force_n() == pytest.approx(c.force_n, abs=0.3)
+    assert 95.5 < c.surface_z_mm < 96.5  # 20 N is 4 mm into this tissue
+
+
+def test_the_body_surface_is_the_slab_top_over_the_ellipse_and_nothing_beyond() -> None:
+    slab = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.0, 80.0))
+    outcome, ctx, _ = contact_on(slab, surface_cell_mm=5.0)
+    assert outcome == "done"
+    surface: BodySurface = ctx.get("body_surface")
+    assert surface.source == "camera" and surface.cell_mm == 5.0
+    g = surface.grid()
+    seen = np.isfinite(g)
+    assert np.all(g[seen] == pytest.approx(100.0, abs=0.01))
+    # each cell sampled on a 6 x 6 grid: wholly on the ellipse -> seen; wholly off it -> unseen
+    c = surface.cell_mm
+    s = (np.arange(6) + 0.5) / 6.0
+    on_fraction = np.zeros(g.shape)
+    for i in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            x, y = np.meshgrid((surface.ix0 + i + s) * c, (surface.iy0 + j + s) * c)
+            on_fraction[i, j] = slab.inside(x, y).mean()
+    assert seen[on_fraction == 1.0].all()
+    assert not seen[on_fraction == 0.0].any()
+    # and the map reaches the ellipse's extremes: x 340..580, y -40..120
+    xs = (surface.ix0 + np.nonzero(seen)[0] + 0.5) * c
+    ys = (surface.iy0 + np.nonzero(seen)[1] + 0.5) * c
+    assert xs.min() < 345.0 and xs.max() > 575.0 and ys.min() < -35.0 and ys.max() > 115.0
+    assert seen.sum() * c * c == pytest.approx(np.pi * 120.0 * 80.0, rel=0.05)
+
+
+def test_no_body_in_view_is_no_body_and_the_probe_stays_at_the_camera_view() -> None:
+    outcome, ctx, stub = contact_on(None)
+    assert outcome == "no_body"
+    assert "contact" not in ctx and "body_surface" not in ctx
+    assert stub.camera.captures == 1
+    np.testing.assert_allclose(stub.rig.robot.tcp_pose()[:3, 3], CAMERA_AT, atol=1e-9)
+
+
+def test_a_body_too_small_to_count_is_no_body() -> None:
+    """An ellipse of 40 x 25 mm images as pi 40 25 (211.6 / 511.3)^2 = 538 px, under min_body_px (2000)."""
+    outcome, ctx, stub = contact_on(EllipticSlab(semi_axes_mm=(40.0, 25.0)))
+    assert outcome == "no_body"
+    assert int(body_mask(stub.camera.capture().rgb, (0, 80, 30), (25, 255, 255)).sum()) == pytest.approx(538, rel=0.05)
+
+
+def test_a_body_the_camera_sees_but_the_probe_never_touches_is_no_contact() -> None:
+    """The camera sees the slab, the arm descends onto nothing: the full 120 mm descent, no contact."""
+    slab = EllipticSlab()
+    outcome, ctx, stub = contact_on(None, camera_body=slab)
+    assert outcome == "no_contact"
+    assert "contact" not in ctx and ctx.get("body_surface").source == "camera"
+    # hover 60 mm above the top (z 160), then 120 mm down: stopped at z 40, above the table
+    assert stub.rig.robot.tcp_pose()[2, 3] == pytest.approx(160.0 - 120.0, abs=1e-3)  # depth is float32
