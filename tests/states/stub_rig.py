@@ -16,6 +16,7 @@ stacking are the real ones. The rig carries no truth (``Rig.truth`` is None), as
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -71,26 +72,27 @@ class EllipticSlab:
 
 
 class EllipseCamera:
-    """The RGB-D camera on the probe, looking at the slab's top (or, ``body=None``, at the bare table).
+    """The RGB-D camera on the probe, looking at slabs' tops (none: the bare table).
 
     Every pixel's ray is cast from the camera's pose (the arm's TCP and the calibration) to
-    the plane of the slab's top: inside the ellipse it is body-coloured at that depth,
-    otherwise it goes on to the grey table. Colours and intrinsics are the twin's camera's.
+    the plane of each slab's top, the highest first: inside its ellipse it is body-coloured
+    at that depth, otherwise it goes on to the next and at last to the grey table. Colours
+    and intrinsics are the twin's camera's.
     """
 
-    def __init__(self, robot: SimRobot, calibration: Calibration, body: EllipticSlab | None) -> None:
-        self.robot, self.calibration, self.body = robot, calibration, body
+    def __init__(self, robot: SimRobot, calibration: Calibration, bodies: Sequence[EllipticSlab]) -> None:
+        self.robot, self.calibration = robot, calibration
+        self.bodies = sorted(bodies, key=lambda b: -b.top_mm)
         params = CameraRenderParams()
         self.intrinsics: CameraIntrinsics = params.intrinsics()
         self.body_rgb, self.table_rgb = params.body_rgb, params.table_rgb
-        self.captures = 0
+        self.frames: list[RgbdFrame] = []  # every frame captured, in order
 
     def pose(self) -> np.ndarray:
         """T_base_from_camera now."""
         return self.robot.tcp_pose() @ self.calibration.T_tcp_from_camera()
 
     def capture(self) -> RgbdFrame:
-        self.captures += 1
         k = self.intrinsics
         T = self.pose()
         v, u = np.mgrid[0 : k.height, 0 : k.width].astype(float)
@@ -100,13 +102,17 @@ class EllipseCamera:
         rgb = np.empty((k.height, k.width, 3), np.uint8)
         rgb[...] = self.table_rgb
         depth = (TABLE_Z_MM - o[2]) / d[..., 2]  # camera depth of the table along each ray
-        if self.body is not None:
-            t_top = (self.body.top_mm - o[2]) / d[..., 2]
+        free = np.ones(depth.shape, bool)  # rays that hit no higher slab
+        for body in self.bodies:
+            t_top = (body.top_mm - o[2]) / d[..., 2]
             hit = o + t_top[..., None] * d
-            on = self.body.inside(hit[..., 0], hit[..., 1])
+            on = free & body.inside(hit[..., 0], hit[..., 1])
             rgb[on] = self.body_rgb
             depth = np.where(on, t_top, depth)
-        return RgbdFrame(rgb=rgb, depth_mm=depth.astype(np.float32), intrinsics=k, t_s=self.robot.clock.now(), T_base_from_camera=T)
+            free &= ~on
+        frame = RgbdFrame(rgb=rgb, depth_mm=depth.astype(np.float32), intrinsics=k, t_s=self.robot.clock.now(), T_base_from_camera=T)
+        self.frames.append(frame)
+        return frame
 
 
 @dataclass(frozen=True)
@@ -196,19 +202,20 @@ class StubRig:
 def stub_rig(
     body: EllipticSlab | None,
     start_mm: tuple[float, float, float],
-    camera_body: EllipticSlab | None = None,
+    camera_bodies: Sequence[EllipticSlab] | None = None,
     vessel: Vessel | None = None,
 ) -> StubRig:
     """The twin's arm over ``body`` (None: the bare table) with the probe at ``start_mm``, pointing down.
 
-    The camera shows ``camera_body`` (default: the same slab); the probe images ``vessel``
+    The camera shows ``camera_bodies`` (default: the slab); the probe images ``vessel``
     (default: none in reach). The mission's force watchdog (45 N) watches every tick.
     """
     arm = SimArm(body if body is not None else BareTable(), QUIET, 0, probe_down_pose(np.array(start_mm, dtype=float)), table_z_mm=TABLE_Z_MM)
     clock, scope = VirtualClock(), CancelScope()
     robot = SimRobot(arm, clock, scope, Watchdogs([ForceLimit("force", ForceLimitParams())], scope))
     calibration = Calibration()
-    camera = EllipseCamera(robot, calibration, camera_body if camera_body is not None else body)
+    shown = camera_bodies if camera_bodies is not None else [] if body is None else [body]
+    camera = EllipseCamera(robot, calibration, shown)
     probe = VesselProbe(robot, vessel if vessel is not None else Vessel((0.0, 0.0, -1000.0)))
     rig = Rig(robot=robot, camera=camera, probe=probe, clock=clock, calibration=calibration)
     return StubRig(rig, arm, camera, probe, scope)

@@ -8,6 +8,8 @@ the base frame, with the analytic cylinder on the same grid.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 import SimpleITK as sitk
@@ -21,11 +23,11 @@ SLAB = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.
 VESSEL = Vessel(point_mm=(460.0, 40.0, 74.0), direction=(1.0, 0.15, 0.0), radius_mm=5.0)
 
 
-def acquire_at_branch(**params: object):
+def acquire_at_branch(**params: Any):
     stub = stub_rig(SLAB, (460.0, 40.0, 110.0), vessel=VESSEL)
     pressed_on(stub.rig)
     p_branch = stub.rig.robot.tcp_pose()[:3, 3].copy()  # where Centralize left the probe
-    state = Acquire("Acquire", AcquireParams(segmenter="classical", **params))  # type: ignore[arg-type]
+    state = Acquire("Acquire", AcquireParams(segmenter="classical", **params))
     outcome, ctx = run_state(state, stub, {"body_surface": SLAB.map(), "p_branch": p_branch})
     return outcome, ctx, p_branch
 

@@ -8,6 +8,8 @@ the state stops when the offset is within epsilon_1 (7 px = 3.5 mm at 0.5 mm by 
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -19,10 +21,10 @@ SLAB = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.
 VESSEL = Vessel(point_mm=(460.0, 40.0, 74.0), direction=(1.0, 0.15, 0.0), radius_mm=5.0)
 
 
-def centralize_from(y_mm: float, vessel: Vessel = VESSEL, **params: object):
+def centralize_from(y_mm: float, vessel: Vessel = VESSEL, **params: Any):
     stub = stub_rig(SLAB, (460.0, y_mm, 110.0), vessel=vessel)
     pressed_on(stub.rig)
-    state = Centralize("Centralize", CentralizeParams(segmenter="classical", **params))  # type: ignore[arg-type]
+    state = Centralize("Centralize", CentralizeParams(segmenter="classical", **params))
     outcome, ctx = run_state(state, stub, {"body_surface": SLAB.map()})
     lateral_mm = [float(T[1, 3]) for T in stub.probe.poses]  # one frame per iteration: moves = frames - 1
     return outcome, ctx, stub, lateral_mm

@@ -8,6 +8,8 @@ must end where the tissue law puts 20 N: the top less the depth of F = k1 d + k2
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -21,9 +23,9 @@ from tests.states.stub_rig import EllipticSlab, press_depth_mm, run_state, stub_
 CAMERA_AT = (430.0, 0.0, 500.0)  # Contact's default camera view: the probe starts there
 
 
-def contact_on(slab: EllipticSlab | None, camera_body: EllipticSlab | None = None, **params: object):
-    stub = stub_rig(slab, CAMERA_AT, camera_body=camera_body)
-    outcome, ctx = run_state(Contact("Contact", ContactParams(**params)), stub)  # type: ignore[arg-type]
+def contact_on(slab: EllipticSlab | None, camera_bodies: list[EllipticSlab] | None = None, **params: Any):
+    stub = stub_rig(slab, CAMERA_AT, camera_bodies=camera_bodies)
+    outcome, ctx = run_state(Contact("Contact", ContactParams(**params)), stub)
     return outcome, ctx, stub
 
 
@@ -73,11 +75,26 @@ def test_the_body_surface_is_the_slab_top_over_the_ellipse_and_nothing_beyond() 
     assert seen.sum() * c * c == pytest.approx(np.pi * 120.0 * 80.0, rel=0.05)
 
 
+def test_the_body_is_the_largest_body_coloured_region_not_a_smaller_one_beside_it() -> None:
+    """A brown towel (60 x 40 mm, 5 mm high) on the table beside the slab: the body point stays the slab's centre."""
+    slab = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.0, 80.0))
+    towel = EllipticSlab(top_mm=5.0, centre_xy_mm=(330.0, -150.0), semi_axes_mm=(60.0, 40.0))
+    outcome, ctx, stub = contact_on(slab, camera_bodies=[slab, towel])
+    assert outcome == "done"
+    c: ContactPoint = ctx.get("contact")
+    assert np.linalg.norm(np.subtract(c.body_point_mm, [460.0, 40.0, 100.0])) < 0.2
+    (frame,) = stub.camera.frames  # the one view Contact took
+    brown_px = int(np.all(frame.rgb == stub.camera.body_rgb, axis=-1).sum())
+    towel_px = np.pi * 60.0 * 40.0 * (stub.camera.intrinsics.fx / (frame.T_base_from_camera[2, 3] - 5.0)) ** 2  # 919 px
+    assert brown_px - c.body_pixels == pytest.approx(towel_px, rel=0.05)  # the towel shows, but is not the body
+    assert np.isnan(ctx.get("body_surface").heights_at_mm(np.array([330.0, -150.0]))[0])  # and is not in the map
+
+
 def test_no_body_in_view_is_no_body_and_the_probe_stays_at_the_camera_view() -> None:
     outcome, ctx, stub = contact_on(None)
     assert outcome == "no_body"
     assert "contact" not in ctx and "body_surface" not in ctx
-    assert stub.camera.captures == 1
+    assert len(stub.camera.frames) == 1
     np.testing.assert_allclose(stub.rig.robot.tcp_pose()[:3, 3], CAMERA_AT, atol=1e-9)
 
 
@@ -85,13 +102,13 @@ def test_a_body_too_small_to_count_is_no_body() -> None:
     """An ellipse of 40 x 25 mm images as pi 40 25 (211.6 / 511.3)^2 = 538 px, under min_body_px (2000)."""
     outcome, ctx, stub = contact_on(EllipticSlab(semi_axes_mm=(40.0, 25.0)))
     assert outcome == "no_body"
-    assert int(body_mask(stub.camera.capture().rgb, (0, 80, 30), (25, 255, 255)).sum()) == pytest.approx(538, rel=0.05)
+    assert int(body_mask(stub.camera.frames[0].rgb, (0, 80, 30), (25, 255, 255)).sum()) == pytest.approx(538, rel=0.05)
 
 
 def test_a_body_the_camera_sees_but_the_probe_never_touches_is_no_contact() -> None:
     """The camera sees the slab, the arm descends onto nothing: the full 120 mm descent, no contact."""
     slab = EllipticSlab()
-    outcome, ctx, stub = contact_on(None, camera_body=slab)
+    outcome, ctx, stub = contact_on(None, camera_bodies=[slab])
     assert outcome == "no_contact"
     assert "contact" not in ctx and ctx.get("body_surface").source == "camera"
     # hover 60 mm above the top (z 160), then 120 mm down: stopped at z 40, above the table
