@@ -41,12 +41,6 @@ QUIET = ArmParams(force_noise_n=0.0, torque_noise_nmm=0.0, force_bias_n=0.0, for
 TABLE_Z_MM = 0.0
 
 
-def press_depth_mm(force_n: float, params: ArmParams = QUIET) -> float:
-    """The tissue law F = k1 d + k2 d^2 solved for d: how deep the tip sits at ``force_n``."""
-    k1, k2 = params.tissue_k1_n_per_mm, params.tissue_k2_n_per_mm2
-    return float((-k1 + np.sqrt(k1 * k1 + 4.0 * k2 * force_n)) / (2.0 * k2))
-
-
 @dataclass(frozen=True)
 class EllipticSlab:
     """A block of tissue with a flat top at ``top_mm`` over an ellipse (axes along base x and y); table elsewhere."""
@@ -131,11 +125,6 @@ class Vessel:
         """Distance of base-frame points (..., 3) from the vessel's axis."""
         r = np.asarray(points_mm, dtype=float) - np.asarray(self.point_mm)
         return np.linalg.norm(r - (r @ self.axis())[..., None] * self.axis(), axis=-1)
-
-    def centre_at_x_mm(self, x_mm: float) -> np.ndarray:
-        """Where the axis crosses the plane base x = ``x_mm`` (the probe's image plane there)."""
-        a, p = self.axis(), np.asarray(self.point_mm)
-        return p + (x_mm - p[0]) / a[0] * a
 
 
 @dataclass

@@ -14,13 +14,15 @@ import numpy as np
 import pytest
 
 from liverfsm.drivers.base import Calibration
+from liverfsm.drivers.sim.arm import tissue_force_n
 from liverfsm.geometry import probe_down_pose
 from liverfsm.states.contact import Contact, ContactPoint, ContactParams, body_mask
 from liverfsm.states.body_surface import BodySurface
 
-from tests.states.stub_rig import EllipticSlab, press_depth_mm, run_state, stub_rig
+from tests.states.stub_rig import QUIET, EllipticSlab, run_state, stub_rig
 
 CAMERA_AT = (430.0, 0.0, 500.0)  # Contact's default camera view: the probe starts there
+SLAB = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.0, 80.0))
 
 
 def contact_on(slab: EllipticSlab | None, camera_bodies: list[EllipticSlab] | None = None, **params: Any):
@@ -30,8 +32,7 @@ def contact_on(slab: EllipticSlab | None, camera_bodies: list[EllipticSlab] | No
 
 
 def test_contact_finds_the_slab_centre_and_touches_down_on_its_top_at_the_target_force() -> None:
-    slab = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.0, 80.0))
-    outcome, ctx, stub = contact_on(slab)
+    outcome, ctx, stub = contact_on(SLAB)
     assert outcome == "done"
     c: ContactPoint = ctx.get("contact")
     # the body point: the ellipse's centre on the top, deprojected from the depth
@@ -44,14 +45,14 @@ def test_contact_finds_the_slab_centre_and_touches_down_on_its_top_at_the_target
     # the touch-down: straight below the body point, pressed to 20 N, the tip 4 mm into the top
     assert c.force_n == pytest.approx(20.0, abs=0.5)
     assert c.p0_mm[:2] == pytest.approx(c.body_point_mm[:2], abs=1e-6)
-    assert c.surface_z_mm == pytest.approx(100.0 - press_depth_mm(c.force_n), abs=0.05)
-    assert stub.arm.contact_force_n() == pytest.approx(c.force_n, abs=0.3)
-    assert 95.5 < c.surface_z_mm < 96.5  # 20 N is 4 mm into this tissue
+    # the tip sits where the twin's tissue law gives that force: F(d) = k1 d + k2 d^2 = 20 N at d = 4 mm
+    assert tissue_force_n(100.0 - c.surface_z_mm, QUIET) == pytest.approx(c.force_n, abs=0.05)
+    assert stub.arm.contact_force_n() == pytest.approx(c.force_n, abs=0.05)
+    assert c.surface_z_mm == pytest.approx(96.0, abs=0.1)
 
 
 def test_the_body_surface_is_the_slab_top_over_the_ellipse_and_nothing_beyond() -> None:
-    slab = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.0, 80.0))
-    outcome, ctx, _ = contact_on(slab, surface_cell_mm=5.0)
+    outcome, ctx, _ = contact_on(SLAB, surface_cell_mm=5.0)
     assert outcome == "done"
     surface: BodySurface = ctx.get("body_surface")
     assert surface.source == "camera" and surface.cell_mm == 5.0
@@ -65,7 +66,7 @@ def test_the_body_surface_is_the_slab_top_over_the_ellipse_and_nothing_beyond() 
     for i in range(g.shape[0]):
         for j in range(g.shape[1]):
             x, y = np.meshgrid((surface.ix0 + i + s) * c, (surface.iy0 + j + s) * c)
-            on_fraction[i, j] = slab.inside(x, y).mean()
+            on_fraction[i, j] = SLAB.inside(x, y).mean()
     assert seen[on_fraction == 1.0].all()
     assert not seen[on_fraction == 0.0].any()
     # and the map reaches the ellipse's extremes: x 340..580, y -40..120
@@ -77,9 +78,8 @@ def test_the_body_surface_is_the_slab_top_over_the_ellipse_and_nothing_beyond() 
 
 def test_the_body_is_the_largest_body_coloured_region_not_a_smaller_one_beside_it() -> None:
     """A brown towel (60 x 40 mm, 5 mm high) on the table beside the slab: the body point stays the slab's centre."""
-    slab = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.0, 80.0))
     towel = EllipticSlab(top_mm=5.0, centre_xy_mm=(330.0, -150.0), semi_axes_mm=(60.0, 40.0))
-    outcome, ctx, stub = contact_on(slab, camera_bodies=[slab, towel])
+    outcome, ctx, stub = contact_on(SLAB, camera_bodies=[SLAB, towel])
     assert outcome == "done"
     c: ContactPoint = ctx.get("contact")
     assert np.linalg.norm(np.subtract(c.body_point_mm, [460.0, 40.0, 100.0])) < 0.2
@@ -107,8 +107,7 @@ def test_a_body_too_small_to_count_is_no_body() -> None:
 
 def test_a_body_the_camera_sees_but_the_probe_never_touches_is_no_contact() -> None:
     """The camera sees the slab, the arm descends onto nothing: the full 120 mm descent, no contact."""
-    slab = EllipticSlab()
-    outcome, ctx, stub = contact_on(None, camera_bodies=[slab])
+    outcome, ctx, stub = contact_on(None, camera_bodies=[SLAB])
     assert outcome == "no_contact"
     assert "contact" not in ctx and ctx.get("body_surface").source == "camera"
     # hover 60 mm above the top (z 160), then 120 mm down: stopped at z 40, above the table
