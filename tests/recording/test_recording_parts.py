@@ -5,6 +5,8 @@ sinks (file + live viewer over gRPC), the 3D eye's framing and focus, the missio
 from __future__ import annotations
 
 import io
+import os
+import signal
 import socket
 import subprocess
 import time
@@ -121,7 +123,11 @@ def _free_port() -> int:
 def test_live_viewer_gets_a_sink_beside_the_file(tmp_path: Path) -> None:
     """--viewer ADDR: the recording streams to a gRPC server and run.rrd is still complete."""
     port = _free_port()
-    server = subprocess.Popen([str(RERUN), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # its own process group: the `rerun` script starts the viewer binary as a child, which a
+    # terminate() of the script alone would leave running after the test
+    server = subprocess.Popen(
+        [str(RERUN), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     try:
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
@@ -133,7 +139,7 @@ def test_live_viewer_gets_a_sink_beside_the_file(tmp_path: Path) -> None:
         rec.log_text("hello viewer")
         rec.close()
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
     texts = [text for _, text in Rrd(tmp_path / "run.rrd").texts()]
     assert texts == ["hello viewer"]
