@@ -5,7 +5,8 @@ Every frame of the grid dataset gets the CT's HV annotation resampled on its pla
 ``T_base_from_ct`` as its full-vessel and branching-point labels, and a per-frame confidence;
 the shards are rewritten with ``labels: auto``. Each labelled frame goes to the recording
 (the frame, its label as the mask, the confidence as a plot) for review in rerun before
-training. On the sim, the labels' Dice against the twin's truth is reported (evaluation only).
+training. The state reports its summary (``auto_labels``); on the sim the twin's truth observer
+adds the labels' overlap with the truth to it (drivers/sim/truth_observer.py).
 """
 
 from __future__ import annotations
@@ -18,8 +19,7 @@ from liverfsm.drivers.base import UsFrame
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.autolabel import AutoLabelParams, auto_label
-from liverfsm.vision.dataset import HV_LABELS, read_manifest
-from liverfsm.vision.metrics import OverlapMetrics, overlap_metrics
+from liverfsm.vision.dataset import read_manifest
 from liverfsm.vision.rig_dataset import load_shard, relabel_shard
 
 
@@ -32,7 +32,6 @@ class AutoLabelSummary(BaseModel):
     mean_confidence: float
     frames_with_vessel: int
     registration_quality: float
-    truth: OverlapMetrics | None = Field(None, description="sim only: pooled full-vessel overlap of the auto-labels with the twin's truth")
 
 
 class AutoLabel(State[AutoLabelStateParams]):
@@ -56,7 +55,6 @@ class AutoLabel(State[AutoLabelStateParams]):
         spacing = manifest.pixel_spacing_mm
         confs: list[float] = []
         n_vessel = 0
-        pred_all, truth_all = [], []
         for shard in manifest.shards:
             ctx.check()
             arrays = load_shard(folder, shard)
@@ -68,18 +66,12 @@ class AutoLabel(State[AutoLabelStateParams]):
                 rec.label_confidence(float(c))
             confs.extend(conf.tolist())
             n_vessel += int(full.reshape(len(full), -1).any(axis=1).sum())
-            if "truth_labels" in arrays:
-                pred_all.append(full)
-                truth_all.append(np.isin(arrays["truth_labels"], HV_LABELS))
-        truth = overlap_metrics(np.concatenate(pred_all), np.concatenate(truth_all)) if pred_all else None
         summary = AutoLabelSummary(
             frames=len(confs),
             mean_confidence=float(np.mean(confs)) if confs else 0.0,
             frames_with_vessel=n_vessel,
             registration_quality=quality,
-            truth=truth,
         )
-        ctx.set("auto_labels", summary)
-        extra = f"; Dice against the twin's truth {truth.dice:.3f}" if truth is not None else ""
-        ctx.log(f"auto-labelled {summary.frames} frames ({n_vessel} with vessel), mean confidence {summary.mean_confidence:.2f}{extra}")
+        ctx.set("auto_labels", ctx.report("auto_labels", summary))
+        ctx.log(f"auto-labelled {summary.frames} frames ({n_vessel} with vessel), mean confidence {summary.mean_confidence:.2f}")
         return "done"

@@ -1,7 +1,7 @@
 """What the twin's truth observer adds to a run's summary: the scored sections, and how they are scored.
 
 The models extend the states' own reports (``RegistrationReport``, ``TargetResult``,
-``RetractReport``) with the errors against the truth; the evaluation reads summary.json back
+``RetractReport``, ``AutoLabelSummary``) with the errors against the truth; the evaluation reads summary.json back
 as these models. The scoring functions take a :class:`~liverfsm.drivers.base.Truth` and what
 the observer saw (:class:`FrameTruth` per delivered frame); the observer itself is
 :mod:`liverfsm.drivers.sim.truth_observer`.
@@ -18,6 +18,7 @@ from pydantic import BaseModel, Field
 from liverfsm.drivers.base import Truth
 from liverfsm.fan import FanGeometry
 from liverfsm.geometry import apply, centroid_mm, invert
+from liverfsm.states.auto_label import AutoLabelSummary
 from liverfsm.states.image import TargetResult
 from liverfsm.states.register import RegistrationReport
 from liverfsm.states.safe_retract import RetractReport
@@ -73,6 +74,12 @@ class ScoredTarget(TargetResult):
     true_in_view: list[bool] = Field(default_factory=list, description="per image (frame_t_s order): the target projects inside the image and its fan")
     best_plane_distance_mm: float | None = None
     found: bool | None = Field(None, description=f"an image plane within {FOUND_WITHIN_MM} mm of the target, target in view")
+
+
+class ScoredAutoLabels(AutoLabelSummary):
+    """AutoLabel's summary with its labels' pooled full-vessel overlap with the twin's truth."""
+
+    truth: OverlapMetrics | None = Field(None, description="pooled full-vessel overlap of the auto-labels with the truth labels of the frames")
 
 
 class ScoredRetract(RetractReport):
@@ -140,6 +147,23 @@ def score_target(truth: Truth, target: TargetResult, frames: list[FrameTruth]) -
         best_plane_distance_mm=min(distances) if distances else None,
         found=found,
     )
+
+
+def score_auto_labels(report: AutoLabelSummary, dataset_dir: Any) -> ScoredAutoLabels:
+    """The auto-labels in the grid dataset's shards against the truth labels the observer stored
+    beside them (pooled full-vessel overlap); no truth labels, no overlap."""
+    from liverfsm.vision.dataset import HV_LABELS, read_manifest
+    from liverfsm.vision.metrics import overlap_metrics
+    from liverfsm.vision.rig_dataset import load_shard
+
+    pred, truth = [], []
+    for shard in read_manifest(dataset_dir).shards:
+        arrays = load_shard(dataset_dir, shard)
+        if "truth_labels" in arrays:
+            pred.append(arrays["full"])
+            truth.append(np.isin(arrays["truth_labels"], HV_LABELS))
+    overlap = overlap_metrics(np.concatenate(pred), np.concatenate(truth)) if pred else None
+    return ScoredAutoLabels(**dict(report), truth=overlap)
 
 
 def score_retract(truth: Truth, report: RetractReport) -> ScoredRetract:

@@ -14,7 +14,8 @@ hardware-in-the-loop run whose body is the twin's). What it adds to the run dire
 - summary.json ``retract``: the true tip and its clearance above the body (or the table);
 - ``truth/<state>.npz`` for an Acquire state when the twin keeps acquisition masks (the
   segmentation experiment): the full-vessel and branching-point masks of each kept frame;
-- a GridScan's shards: the truth label of each frame (``truth_labels``), for scoring auto-labels.
+- a GridScan's shards: the truth label of each frame (``truth_labels``), and AutoLabel's summary: its
+  labels' overlap with them.
 
 Each frame's truth is taken when the probe delivers it (the frame tap); a target's true
 position is the truth of the moment the state turned to it (``TargetResult.started_s``). The
@@ -75,7 +76,8 @@ class TruthObserver(Observer):
             self._labels[frame.t_s] = self.truth.label_image()
 
     def report(self, ctx: Context, key: str, section: Any) -> Any:
-        from liverfsm.drivers.sim.scores import FOUND_WITHIN_MM, score_registration, score_retract, score_target
+        from liverfsm.drivers.sim.scores import FOUND_WITHIN_MM, score_auto_labels, score_registration, score_retract, score_target
+        from liverfsm.states.auto_label import AutoLabelSummary
         from liverfsm.states.image import TargetResult
         from liverfsm.states.recording import liver_recording
         from liverfsm.states.register import RegistrationReport
@@ -99,6 +101,11 @@ class TruthObserver(Observer):
             return scored_targets
         if key == "retract" and isinstance(section, RetractReport) and section.arm_reachable:
             return score_retract(self.truth, section)
+        if key == "auto_labels" and isinstance(section, AutoLabelSummary) and "grid_dataset" in ctx:
+            scored_labels = score_auto_labels(section, ctx.get("grid_dataset"))
+            if scored_labels.truth is not None:
+                ctx.log(f"auto-labels against the truth: Dice {scored_labels.truth.dice:.3f}")
+            return scored_labels
         return section
 
     def state_exited(self, ctx: Context, visit: StateVisit) -> None:

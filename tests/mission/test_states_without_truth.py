@@ -17,6 +17,7 @@ STATES = Path(__file__).resolve().parents[2] / "states"
 # measured quantities and context keys of the states: they are not listed)
 TRUTH_ONLY = {"truth", "true_probe_pose", "seen_by_probe", "T_seen_from_true", "ct_to_base", "label_image", "hv_masks", "label_acquisitions", "world"}
 PROBING = {"getattr", "hasattr", "setattr"}
+TRUTH_DATA = {"truth_labels"}  # the columns the truth observer adds to a state's files (a GridScan's shards)
 
 
 def truth_accesses(source: str) -> list[str]:
@@ -28,6 +29,8 @@ def truth_accesses(source: str) -> list[str]:
         elif isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id in PROBING:
             names = [a.value for a in node.args if isinstance(a, ast.Constant) and isinstance(a.value, str)]
             found += [f"{node.lineno}: {node.func.id}(..., {n!r})" for n in names if n in TRUTH_ONLY]
+        elif isinstance(node, ast.Constant) and node.value in TRUTH_DATA:
+            found.append(f"{node.lineno}: {node.value!r}")
         elif isinstance(node, ast.ImportFrom) and node.module is not None:
             if node.module.startswith("liverfsm.drivers.sim"):
                 found.append(f"{node.lineno}: from {node.module} import ...")
@@ -52,6 +55,7 @@ def run(rig, ctx):
     b = getattr(rig.probe, "label_image", None)
     c = hasattr(ctx.resources, "truth")
     d = rig.probe.arm.true_probe_pose()
+    e = load_shard(folder, shard)["truth_labels"]
     return rig.robot.tcp_pose(), ctx.get("T_base_from_ct")
 """
     assert truth_accesses(source) == [
@@ -62,4 +66,5 @@ def run(rig, ctx):
         "7: getattr(..., 'label_image')",
         "8: hasattr(..., 'truth')",
         "9: .true_probe_pose",
+        "10: 'truth_labels'",
     ]
