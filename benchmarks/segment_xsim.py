@@ -45,10 +45,11 @@ def frame_plan() -> list[tuple[int, float, float, tuple[float, float]]]:
 def twin_plane(seed: int, force: float, yaw: float, offset_mm: tuple[float, float], phantoms: dict[int, object]) -> dict[str, np.ndarray]:
     """The twin's side of a frame: tissue codes of the plane, the HV and branching-point labels
     (not yet cut by any shadow), and the twin's own B-mode frame for comparison."""
+    from liverfsm.drivers.sim.collect import pressed_probe_pose
     from liverfsm.drivers.sim.phantom import make_phantom
     from liverfsm.drivers.sim.ultrasound import UltrasoundSim
     from liverfsm.drivers.sim.profiles import ultrasound_params_for
-    from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask, probe_pose_on_surface
+    from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask
 
     if seed not in phantoms:
         phantoms[seed] = make_phantom(seed)
@@ -56,7 +57,7 @@ def twin_plane(seed: int, force: float, yaw: float, offset_mm: tuple[float, floa
     # the cached frames' planes: the linear thin plane, whatever probe ``bench`` images with
     sim = UltrasoundSim(ph, ultrasound_params_for("bench_linear"), seed=seed)  # type: ignore[arg-type]
     c = np.asarray(ph.confluence_mm, float)  # type: ignore[attr-defined]
-    T = probe_pose_on_surface(ph, c[0] + offset_mm[0], c[1] + offset_mm[1], yaw)
+    T = pressed_probe_pose(ph, c[0] + offset_mm[0], c[1] + offset_mm[1], yaw, force, sim.params.deformation)  # type: ignore[arg-type]
     stages = sim.render_stages(T, force)
     return {
         "labels": stages.labels,

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from liverfsm.drivers.sim.deformation import DeformationParams, surface_push_mm
 from liverfsm.drivers.sim.phantom import Phantom, make_phantom
 from liverfsm.drivers.sim.profiles import ultrasound_params_for
 from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
@@ -97,6 +98,19 @@ def collect(out_dir: str | Path, params: CollectParams, progress: bool = True) -
     return manifest
 
 
+def pressed_probe_pose(phantom: Phantom, x: float, y: float, yaw_rad: float, force_n: float, deformation: DeformationParams) -> np.ndarray:
+    """T_phantom_from_probe of a probe pressed into the skin at (x, y) with ``force_n``, pointing down.
+
+    The face stands ``surface_push_mm(force_n)`` below the undeformed skin, as the arm's press puts
+    it (bench: 4 mm at 20 N) and as the ultrasound simulator's compression field assumes. A pose
+    on the undeformed skin instead images a gel gap of that depth under the face, and no line
+    couples once the gap passes the gel's 4 mm (above 20 N on ``bench``): black frames.
+    """
+    T = probe_pose_on_surface(phantom, x, y, yaw_rad)
+    T[2, 3] -= surface_push_mm(force_n, deformation)
+    return T
+
+
 def _sweep(
     sim: UltrasoundSim,
     phantom: Phantom,
@@ -116,7 +130,7 @@ def _sweep(
     t0 = time.perf_counter()
     for i, (x, y) in enumerate(xy):
         force = float(rng.uniform(*params.force_range_n))
-        T = probe_pose_on_surface(phantom, float(x), float(y), placement.yaw_rad)
+        T = pressed_probe_pose(phantom, float(x), float(y), placement.yaw_rad, force, sim.params.deformation)
         image, label = sim.render(T, force, with_labels=True)
         assert label is not None
         label = visible_labels(label, sim.fan, sim.spacing_mm)  # nothing is labelled inside an acoustic shadow

@@ -117,7 +117,8 @@ def _fresh_twin_frames(seed: int, n: int = 24) -> tuple[np.ndarray, np.ndarray, 
     from liverfsm.drivers.sim.phantom import make_phantom
     from liverfsm.drivers.sim.ultrasound import UltrasoundSim, visible_labels
     from liverfsm.drivers.sim.profiles import ultrasound_params_for
-    from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask, probe_pose_on_surface
+    from liverfsm.drivers.sim.collect import pressed_probe_pose
+    from liverfsm.vision.dataset import BRANCH_LABELS, HV_LABELS, branch_mask
 
     phantom = make_phantom(seed)
     sim = UltrasoundSim(phantom, ultrasound_params_for("bench"), seed=seed)
@@ -126,7 +127,7 @@ def _fresh_twin_frames(seed: int, n: int = 24) -> tuple[np.ndarray, np.ndarray, 
     images, full, branch, portal = [], [], [], []
     for dx in (np.arange(n) - n / 2) * 1.5:
         force = float(rng.uniform(12.0, 28.0))
-        T = probe_pose_on_surface(phantom, c[0] + dx, c[1] + 4.0, 0.03)
+        T = pressed_probe_pose(phantom, c[0] + dx, c[1] + 4.0, 0.03, force, sim.params.deformation)
         img, lab = sim.render(T, force, with_labels=True)
         lab = visible_labels(lab, sim.fan, sim.spacing_mm)
         images.append(img)

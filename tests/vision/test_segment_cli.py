@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from liverfsm.cli import main
-from liverfsm.vision.dataset import HV_LABELS, file_sha256, probe_pose_on_surface
+from liverfsm.drivers.sim.collect import pressed_probe_pose
+from liverfsm.vision.dataset import HV_LABELS, file_sha256
 from liverfsm.vision.metrics import dice
 from liverfsm.vision.segment import WEIGHTS_PACKAGE
 
@@ -30,7 +31,7 @@ def twin_frames() -> tuple[np.ndarray, np.ndarray]:
     c = np.asarray(phantom.confluence_mm, dtype=float)
     images, truth = [], []
     for i in range(N_FRAMES):
-        T = probe_pose_on_surface(phantom, c[0] + 3.0 * (i - N_FRAMES / 2), c[1], 0.0)
+        T = pressed_probe_pose(phantom, c[0] + 3.0 * (i - N_FRAMES / 2), c[1], 0.0, 20.0, sim.params.deformation)
         image, label = sim.render(T, 20.0, with_labels=True)
         images.append(image)
         truth.append(np.isin(visible_labels(label), HV_LABELS))
