@@ -1,14 +1,48 @@
-"""The paper's MI_OPT (Algorithm 4 line 9) and its intensity variants: SimpleITK rigid registration."""
+"""The paper's MI_OPT (Algorithm 4 line 9) and its intensity variants: SimpleITK rigid registration.
+
+Determinism: ITK 5.4's Mattes mutual information, the paper's metric, merges its threads'
+joint-PDF derivative buffers into shared storage in the order the threads take a mutex, so
+with more than one thread the transform differs in its last digits from run to run (ITK pull
+request #6622 makes the merge ordered; measured here: the evaluation's paper target errors
+differing by 1e-13 to 4e-7 mm between two runs of one seed). A fixed count above one would
+still tie the numbers to that count. ``ImageRegistrationMethod.SetNumberOfThreads`` does not
+reach the metric's own threader, which takes ITK's global default when the registration
+builds it; so the registration runs inside :func:`itk_global_threads`
+(``RegistrationSettings.itk_threads``, 1 by default), which sets that default and restores it.
+"""
 
 from __future__ import annotations
 
-from typing import Callable
+import threading
+from contextlib import contextmanager
+from typing import Callable, Iterator
 
 import numpy as np
 import SimpleITK as sitk
 
 from liverfsm.geometry import T_from_sitk_transform, make_T, rot_z
 from liverfsm.vision.register_settings import RegistrationSettings
+
+
+# ITK's default thread count is one per process: concurrent users of itk_global_threads take turns,
+# so each restores what it found (an RLock: a registration inside another's context does not block)
+_ITK_THREADS_LOCK = threading.RLock()
+
+
+@contextmanager
+def itk_global_threads(threads: int | None) -> Iterator[None]:
+    """ITK's global default number of threads set to ``threads`` inside the block, restored after it
+    (None: left as it is). Other ITK work in the process during the block also gets that many threads."""
+    if threads is None:
+        yield
+        return
+    with _ITK_THREADS_LOCK:
+        before = sitk.ProcessObject.GetGlobalDefaultNumberOfThreads()
+        sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(threads)
+        try:
+            yield
+        finally:
+            sitk.ProcessObject.SetGlobalDefaultNumberOfThreads(before)
 
 
 def _as_float(image: sitk.Image, kind: str, sigma_mm: float) -> sitk.Image:
@@ -38,7 +72,13 @@ def intensity_register(fixed: sitk.Image, moving: sitk.Image, s: RegistrationSet
     A start rotation R_start (the orientation prior, yawed) is folded into the moving image's
     geometry rather than into the Euler angles: a 90-degree axis permutation sits in Euler3D's
     gimbal lock, so the optimiser starts from the identity in the turned coordinates.
+    Runs on ``s.itk_threads`` ITK threads (1: bit-identical run to run; see the module's docstring).
     """
+    with itk_global_threads(s.itk_threads):
+        return _intensity_register(fixed, moving, s, R_start, centre)
+
+
+def _intensity_register(fixed: sitk.Image, moving: sitk.Image, s: RegistrationSettings, R_start: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, float, int]:
     T_turn = make_T(R_start, centre - R_start @ centre)  # turned coordinates -> H'
     f = _as_float(fixed, s.image, s.smoothing_sigma_mm)
     m = _as_float(_turned(moving, R_start, centre), s.image, s.smoothing_sigma_mm)

@@ -30,6 +30,14 @@ class RegistrationSettings(BaseModel):
     interpolator: Literal["nearest", "linear"] = "nearest"
     learning_rate: float = 1.0
     iterations: int = 30
+    itk_threads: int | None = Field(
+        1,
+        ge=1,
+        le=256,
+        description="ITK threads of the intensity registration. 1: the same transform, bit for bit, on every run and machine "
+        "(ITK 5.4's Mattes MI merges its threads' sums in the order they finish); None: ITK's default (every core), faster "
+        "where many cores are free, its results differing in the last digits run to run (up to ~1e-7 mm measured)",
+    )
     shrink_factors: list[int] = [1]
     smoothing_sigmas_vox: list[float] = [0.0]
     # shared by both methods
