@@ -29,19 +29,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from liverfsm.eval.compare import figures
 from liverfsm.eval.runner import EvalConfig, run_evaluation
 
 OVERHEAD_LIMIT = 0.05  # the issue's bound: Ray's overhead per trial under 5 % of a trial's time
 PREDICT_CPUS = 64
-
-
-def _figures(doc: Any) -> Any:
-    """results.json without times, versions and the config (what may differ between executors)."""
-    if isinstance(doc, dict):
-        return {k: _figures(v) for k, v in doc.items() if k not in ("config", "versions", "cpu_s") and "wall" not in k}
-    if isinstance(doc, list):
-        return [_figures(v) for v in doc]
-    return doc
 
 
 def run(name: str, config: EvalConfig, slots: int) -> dict[str, Any]:
@@ -55,7 +47,7 @@ def run(name: str, config: EvalConfig, slots: int) -> dict[str, Any]:
         "name": name, "wall_s": wall, "slots": slots, "trials": len(inside), "trial_wall_s": sum(inside) / len(inside),
         "overhead_per_trial_s": (wall * slots - sum(inside)) / len(inside), "trial_walls_s": inside,
         "trial_cpu_s": sum(t.cpu_s or 0.0 for t in results.trials) / len(inside),
-        "figures": _figures(json.loads((config.out / "results.json").read_text())),
+        "figures": figures(json.loads((config.out / "results.json").read_text())),
     }
 
 

@@ -17,6 +17,7 @@ import pytest
 
 from liverfsm.cli import main
 from liverfsm.eval.aggregate import EvalResults
+from liverfsm.eval.compare import figures
 from liverfsm.eval.runner import RESULT_FILE, EvalConfig, ExecutorOptions, run_evaluation
 from liverfsm.eval.study import load_study
 from liverfsm.eval.sweep import run_sweep
@@ -34,15 +35,6 @@ def local_ray() -> Iterator[None]:
     ray.init(num_cpus=2, object_store_memory=200 * 1024**2, include_dashboard=False, log_to_driver=False)
     yield
     ray.shutdown()
-
-
-def figures(doc: Any) -> Any:
-    """results.json without what may differ between runs of the same trials: times, versions, the config."""
-    if isinstance(doc, dict):
-        return {k: figures(v) for k, v in doc.items() if k not in ("config", "versions", "cpu_s") and "wall" not in k}
-    if isinstance(doc, list):
-        return [figures(v) for v in doc]
-    return doc
 
 
 def tiny(out: Path, **kw: Any) -> EvalConfig:
