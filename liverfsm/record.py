@@ -36,6 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from liverfsm.blueprint import default_blueprint
 
 A = TypeVar("A")
+M = TypeVar("M", bound=BaseModel)
 Outcome = Literal["success", "failure", "aborted", "running"]
 RESERVE_BYTES = 1 << 20  # freed on the first failed write, for the final summary and events
 RESERVE_FILE = ".reserve"
@@ -63,7 +64,13 @@ class StateRecord(BaseModel):
 
 
 class Summary(BaseModel):
-    """summary.json. Domain sections (targets, registration, ...) are added by states as extra keys."""
+    """summary.json: the run as the engine sees it, and the domain's sections.
+
+    The core declares no domain field. A section is a model owned by the module that writes it
+    (``ctx.report("registration", RegistrationReport(...))``; the run's observers may extend
+    it), stored under its key after the core's fields, in the order the states reported them;
+    a reader gets it back as a model with :meth:`section` or :meth:`section_list`.
+    """
 
     model_config = ConfigDict(extra="allow")
 
@@ -83,9 +90,28 @@ class Summary(BaseModel):
     resumed_from: str | None = None
     states: list[StateRecord] = Field(default_factory=list)
     trips: list[dict[str, Any]] = Field(default_factory=list)
-    targets: list[dict[str, Any]] = Field(default_factory=list)
-    registration: dict[str, Any] | None = None
     recording_problem: str | None = Field(None, description="why a run file could not be finished (run.rrd, events)")
+
+    def sections(self) -> dict[str, Any]:
+        """The domain sections as stored (JSON values), in the order they were reported."""
+        return dict(self.model_extra or {})
+
+    def section(self, key: str, model: type[M]) -> M | None:
+        """Section ``key`` read back as ``model`` (its writer's model, or one extending it); None if not reported.
+
+        ValueError (pydantic's, naming the fields) if the stored section is not one.
+        """
+        doc = self.sections().get(key)
+        return None if doc is None else model.model_validate(doc)
+
+    def section_list(self, key: str, model: type[M]) -> list[M]:
+        """A section that is a list of models (``targets``), each read back as ``model``; [] if not reported."""
+        docs = self.sections().get(key)
+        if docs is None:
+            return []
+        if not isinstance(docs, list):
+            raise ValueError(f"summary section {key!r} is a {type(docs).__name__}, not a list")
+        return [model.model_validate(doc) for doc in docs]
 
 
 LOCK_FILE = ".lock"
@@ -332,7 +358,12 @@ class RunRecorder:
 
     # -- summary ----------------------------------------------------------------------------
     def set_section(self, key: str, value: Any) -> None:
-        """Add a domain section (``targets``, ``registration``, ...) to summary.json."""
+        """Add (or replace) a domain section (``targets``, ``registration``, ...) in summary.json.
+
+        ``key`` must not be one of the core's fields (ValueError): a section never overwrites
+        what the engine records."""
+        if key in Summary.model_fields:
+            raise ValueError(f"{key!r} is a field of the run's summary, not a section name")
         with self._lock:
             setattr(self.summary, key, _jsonable(value))
             self.write_summary()

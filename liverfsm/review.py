@@ -1,9 +1,9 @@
 """``liverfsm review RUN_DIR``: what a run did, then its recording in the viewer.
 
 Prints the summary a person wants before opening the recording (outcome, each state's
-outcome, attempts and durations, watchdog trips, the domain's sections such as targets and
-registration), then opens run.rrd in the rerun viewer where a display is available, or
-prints the command that opens it. Reads only the run directory's files: domain-free.
+outcome, attempts and durations, watchdog trips, then each domain section, such as
+registration and targets, in the order the states reported them), then opens run.rrd in the
+rerun viewer where a display is available, or prints the command that opens it. Reads only the run directory's files: domain-free.
 """
 
 from __future__ import annotations
@@ -17,8 +17,6 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence, TextIO
 
 from liverfsm.record import Summary
-
-KNOWN = set(Summary.model_fields)
 
 
 def load_summary(run_dir: Path) -> Summary:
@@ -90,21 +88,16 @@ def print_summary(run_dir: Path, out: TextIO | None = None) -> Summary:
         print(f"watchdog trips ({len(s.trips)}):", file=out)
         for t in s.trips:
             print(f"  t={t.get('t_s', 0):.3f} s  {t.get('monitor')}: {_num(t.get('value'))} > {_num(t.get('limit'))}  {t.get('detail', '')}", file=out)
-    if s.targets:
-        print(f"targets ({len(s.targets)}):", file=out)
-        _table(s.targets, out)
-    extra = s.model_dump()
-    sections = {"registration": s.registration} if s.registration else {}
-    sections.update({k: v for k, v in extra.items() if k not in KNOWN})
-    for key, value in sections.items():
-        print(f"{key}:", file=out)
+    for key, value in s.sections().items():
         if isinstance(value, Mapping):
+            print(f"{key}:", file=out)
             for name, v in _flat(value):
                 print(f"  {name}: {_num(v)}", file=out)
         elif isinstance(value, list) and value and all(isinstance(v, Mapping) for v in value):
+            print(f"{key} ({len(value)}):", file=out)
             _table(value, out)
         else:
-            print(f"  {_num(value)}", file=out)
+            print(f"{key}:\n  {_num(value)}", file=out)
     return s
 
 

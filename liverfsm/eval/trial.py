@@ -179,7 +179,7 @@ def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from
 
 
 def _record(name: str, result: RunResult, summary: Summary) -> RunRecord:
-    transfers = getattr(summary, "transfers", None)
+    transfers = summary.section("transfers", TransferSection)
     return RunRecord(
         name=name,
         outcome=result.outcome,
@@ -187,7 +187,7 @@ def _record(name: str, result: RunResult, summary: Summary) -> RunRecord:
         reason=result.reason,
         wall_s=float(summary.wall_s or 0.0),
         states=[StateTime(name=s.name, outcome=s.outcome, duration_s=s.duration_s, wall_s=s.wall_s) for s in summary.states],
-        transfer_peak_force_n=TransferSection.model_validate(transfers).peak_force_n if transfers else None,
+        transfer_peak_force_n=transfers.peak_force_n if transfers is not None else None,
     )
 
 
@@ -281,7 +281,7 @@ def _overlap(metrics: Any) -> dict[str, float] | None:
 
 
 def _registration_scores(variant: str, summary: Summary, ok: bool) -> RegistrationScores:
-    reg = ScoredRegistration.model_validate(summary.registration) if summary.registration else None
+    reg = summary.section("registration", ScoredRegistration)
     scores = RegistrationScores(variant=variant, ok=ok, wall_s=float(summary.wall_s or 0.0))
     if reg is None:
         return scores
@@ -299,11 +299,12 @@ def _registration_scores(variant: str, summary: Summary, ok: bool) -> Registrati
 
 def _target_scores(method: str, run_dir: Path, summary: Summary, ok: bool, n: int) -> TargetScores:
     """Per target: the true plane distance of the frame at r_x and whether it is in view (poses.json)."""
-    if not ok or not summary.targets:
+    targets = summary.section_list("targets", ScoredTarget) if ok else []
+    if not targets:
         return _missed(method, n)
     scores = []
     spacing = _spacing(summary)
-    for t in (ScoredTarget.model_validate(doc) for doc in summary.targets):
+    for t in targets:
         folder = run_dir / "images" / f"target_{t.index:03d}"
         poses = json.loads((folder / "poses.json").read_text())
         k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"]))

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from liverfsm.drivers.sim.scores import ScoredTarget
 from liverfsm.eval.cli import register  # noqa: F401 - the entry point's module imports
 from liverfsm.eval.missions import ref_path
 from liverfsm.eval.runner import EvalConfig, load_results, run_evaluation
@@ -93,5 +94,5 @@ def test_eps_derivation_matches_a_real_sweep(tiny: tuple[EvalConfig, Path]) -> N
         )
     assert result.outcome == "success"
     derived = [found_at(t["plane_distance_mm"], t["inside"], 3.0) for t in doc["targets"]["default"]["targets"]]
-    real = [bool(t["found"]) for t in summary.targets]
+    real = [bool(t.found) for t in summary.section_list("targets", ScoredTarget)]
     assert real == derived

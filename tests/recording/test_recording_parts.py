@@ -5,6 +5,7 @@ sinks (file + live viewer over gRPC), the 3D eye's framing and focus, the missio
 from __future__ import annotations
 
 import io
+import json
 import socket
 import subprocess
 import time
@@ -13,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from pydantic import BaseModel
 
 from liverfsm.drivers.base import RobotTick
 from liverfsm.geometry import T_probe_from_image
@@ -94,8 +96,9 @@ def test_review_prints_states_trips_and_targets(tmp_path: Path) -> None:
     s = Summary(mission="liver_followup", outcome="aborted", final_state="Aborted", exit_code=1, reason="watchdog")
     s.states = [StateRecord(name="Contact", outcome="done", attempts=1, duration_s=27.3, wall_s=0.4), StateRecord(name="Acquire", outcome="abort (watchdog)", attempts=2, duration_s=3.5)]
     s.trips = [{"monitor": "force_limit", "value": 41.2, "limit": 35.0, "t_s": 30.1, "detail": "contact force 41.2 N > 35 N"}]
-    s.targets = [{"index": 0, "error_mm": 1.25, "found": True, "truth_mm": [1.0, 2.0, 3.0], "sweep": list(range(20))}]
     rec = RunRecorder(tmp_path, s, record=False)
+    rec.set_section("registration", {"method": "chamfer", "after": {"dice": 0.61}})
+    rec.set_section("targets", [{"index": 0, "error_mm": 1.25, "found": True, "truth_mm": [1.0, 2.0, 3.0], "sweep": list(range(20))}])
     rec.close()
     out = io.StringIO()
     assert review(tmp_path, open_viewer=False, out=out) == 0
@@ -103,7 +106,32 @@ def test_review_prints_states_trips_and_targets(tmp_path: Path) -> None:
     assert "outcome aborted" in text and "Contact" in text and "27.30 s" in text and "x2" in text
     assert "force_limit: 41.2 > 35" in text
     assert "error_mm" in text and "1.25" in text and "sweep" not in text  # long lists left out of the table
+    assert text.index("registration:") < text.index("  after.dice: 0.61") < text.index("targets (1):")  # in the order reported
     assert "no recording" in text
+
+
+class _Target(BaseModel):
+    index: int
+    error_mm: float
+
+
+def test_sections_read_back_as_their_models_and_never_replace_the_core_fields(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path, Summary(mission="t"), record=False)
+    rec.set_section("targets", [_Target(index=0, error_mm=1.5), _Target(index=1, error_mm=0.25)])
+    rec.set_section("hover", {"index": 7, "error_mm": 2.0})
+    with pytest.raises(ValueError, match="'outcome' is a field of the run's summary"):
+        rec.set_section("outcome", "success")
+    rec.close()
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    assert doc["outcome"] == "running" and list(doc)[-2:] == ["targets", "hover"]  # sections after the core's fields
+    s = Summary.model_validate(doc)
+    assert s.section_list("targets", _Target) == [_Target(index=0, error_mm=1.5), _Target(index=1, error_mm=0.25)]
+    assert s.section("hover", _Target) == _Target(index=7, error_mm=2.0)
+    assert s.section("registration", _Target) is None and s.section_list("registration", _Target) == []
+    with pytest.raises(ValueError, match="not a list"):
+        s.section_list("hover", _Target)
+    with pytest.raises(ValueError, match="error_mm"):
+        Summary.model_validate({**doc, "hover": {"index": 7}}).section("hover", _Target)
 
 
 def test_display_detection() -> None:
