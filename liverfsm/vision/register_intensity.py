@@ -2,12 +2,12 @@
 
 Determinism: ITK 5.4's Mattes mutual information, the paper's metric, merges its threads'
 joint-PDF derivative buffers into shared storage in the order the threads take a mutex, so
-with more than one thread the transform differs in its last digits from run to run (ITK pull
-request #6622 makes the merge ordered; measured here: the evaluation's paper target errors
+with more than one thread the transform differs in its last digits from run to run (an open
+ITK pull request, #6622, orders the merge; measured here: the evaluation's paper target errors
 differing by 1e-8 to 1.3e-7 mm between two runs of one seed). A fixed count above one would
-still tie the numbers to that count. ``ImageRegistrationMethod.SetNumberOfThreads`` does not
-reach the metric's own threader, which takes ITK's global default when the registration
-builds it; so the registration runs inside :func:`itk_global_threads`
+still tie the numbers to that count. ``ImageRegistrationMethod.SetNumberOfThreads(1)`` alone
+leaves it irreproducible (measured): the metric's own threader takes ITK's global default when
+the registration builds it. So the registration runs inside :func:`itk_global_threads`
 (``RegistrationSettings.itk_threads``, 1 by default), which sets that default and restores it.
 """
 
