@@ -89,6 +89,8 @@ def print_summary(run_dir: Path, out: TextIO | None = None) -> Summary:
         for t in s.trips:
             print(f"  t={t.get('t_s', 0):.3f} s  {t.get('monitor')}: {_num(t.get('value'))} > {_num(t.get('limit'))}  {t.get('detail', '')}", file=out)
     for key, value in s.sections().items():
+        if value is None or value == [] or value == {}:  # nothing reported (an older summary.json's empty defaults)
+            continue
         if isinstance(value, Mapping):
             print(f"{key}:", file=out)
             for name, v in _flat(value):

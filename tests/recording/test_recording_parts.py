@@ -109,6 +109,12 @@ def test_review_prints_states_trips_and_targets(tmp_path: Path) -> None:
     assert "force_limit: 41.2 > 35" in text
     assert "error_mm" in text and "1.25" in text and "sweep" not in text  # long lists left out of the table
     assert text.index("registration:") < text.index("  after.dice: 0.61") < text.index("targets (1):")  # in the order reported
+    # an older summary.json, whose core declared the two sections, empty when not reported
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    (tmp_path / "summary.json").write_text(json.dumps({**doc, "targets": [], "registration": None}))
+    out = io.StringIO()
+    review(tmp_path, open_viewer=False, out=out)
+    assert "targets" not in out.getvalue() and "registration" not in out.getvalue()
     assert "no recording" in text
 
 
