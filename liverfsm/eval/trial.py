@@ -55,7 +55,7 @@ TIMEOUTS = [f"states.{name}.timeout_s={s}" for name, s in (("Register", 3600), (
 # sensor drifts with that clock: the frames after it, and so the numbers, would depend on the
 # machine's load. The evaluation keeps mission time to motion and frames; wall time is reported.
 DETERMINISTIC = ["drivers.count_computation=false"]
-EVAL_VERSION = 8  # bump when a change here alters the numbers: cached trials of another version rerun
+EVAL_VERSION = 9  # bump when a change here alters the numbers: cached trials of another version rerun
 
 
 def stop_after(state: str, continue_at: str) -> list[str]:
@@ -178,7 +178,7 @@ def _engine_run(spec: TrialSpec, folder: Path, overrides: list[str], resume_from
 
 
 def _record(name: str, result: RunResult, summary: Summary) -> RunRecord:
-    transfers = getattr(summary, "transfers", None)
+    transfers = summary.section("transfers", TransferSection)
     return RunRecord(
         name=name,
         outcome=result.outcome,
@@ -186,7 +186,7 @@ def _record(name: str, result: RunResult, summary: Summary) -> RunRecord:
         reason=result.reason,
         wall_s=float(summary.wall_s or 0.0),
         states=[StateTime(name=s.name, outcome=s.outcome, duration_s=s.duration_s, wall_s=s.wall_s) for s in summary.states],
-        transfer_peak_force_n=TransferSection.model_validate(transfers).peak_force_n if transfers else None,
+        transfer_peak_force_n=transfers.peak_force_n if transfers is not None else None,
     )
 
 
@@ -280,7 +280,7 @@ def _overlap(metrics: Any) -> dict[str, float] | None:
 
 
 def _registration_scores(variant: str, summary: Summary, ok: bool) -> RegistrationScores:
-    reg = ScoredRegistration.model_validate(summary.registration) if summary.registration else None
+    reg = summary.section("registration", ScoredRegistration)
     scores = RegistrationScores(variant=variant, ok=ok, wall_s=float(summary.wall_s or 0.0))
     if reg is None:
         return scores
@@ -299,10 +299,11 @@ def _registration_scores(variant: str, summary: Summary, ok: bool) -> Registrati
 def _target_scores(method: str, run_dir: Path, summary: Summary, ok: bool, n: int) -> TargetScores:
     """Per target: the true plane distance of the image at r_x (the one nearest offset 0 in its
     poses.json) and whether the target was in that image's view, fan included (the truth observer's)."""
-    if not ok or not summary.targets:
+    targets = summary.section_list("targets", ScoredTarget) if ok else []
+    if not targets:
         return _missed(method, n)
     scores = []
-    for t in (ScoredTarget.model_validate(doc) for doc in summary.targets):
+    for t in targets:
         poses = json.loads((run_dir / "images" / f"target_{t.index:03d}" / "poses.json").read_text())
         k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"]))
         scored = k < len(t.true_plane_distance_mm) and k < len(t.true_in_view)
