@@ -143,8 +143,9 @@ class BodyMoves:
     whole path, zeroes the force sensor in the air, travels as a guarded move (a touch stops
     it: it rises by ``clearance_mm`` and goes on), descends fast to ``approach_mm`` above the
     mapped surface at the goal and slowly from there until contact (a touch on the fast part
-    is an early contact: it stops at the touch-down threshold), and presses to the force. No
-    contact within ``search_below_mm`` below the map raises :class:`ContactLost`.
+    is checked: it backs off, zeroes the sensor and comes down slowly; touched again, it is an
+    early contact, else the sensor's drift read as force and the descent goes on), and presses
+    to the force. No contact within ``search_below_mm`` below the map raises :class:`ContactLost`.
     """
 
     def __init__(self, ctx: Context, motion: MotionParams) -> None:
@@ -207,20 +208,54 @@ class BodyMoves:
         else:
             raise ContactLost(f"touched the body {m.max_rises + 1} times in the air on the way to {np.round(goal, 1).tolist()}")
         robot.move_linear(probe_down_pose(np.array([goal[0], goal[1], z_air])), *air)
-        mapped = float(surface.heights_at_mm(goal)[0])
+        self._descend(goal, z_air, stats)
+        pressed(self.rig, p)
+
+    def _descend(self, goal: np.ndarray, z_air: float, stats: "TransferStats") -> None:
+        """From the travel height over ``goal`` down to contact: fast to ``approach_mm`` above the mapped surface, slowly from there.
+
+        A touch on the fast part is checked before anything presses from it (:meth:`_touch_confirmed`):
+        the sensor was zeroed before the travel, and on a long way down (SurfaceRegister's, from the
+        camera view 300 mm above the body) its drift and noise can add up to the touch-down threshold in
+        the air (the hard profile's seed 6200 stopped 247 mm above the body and pressed 100 steps into air).
+        """
+        m, p = self.motion, self.motion.press
+        assert self.surface is not None
+        robot = self.rig.robot
+        mapped = float(self.surface.heights_at_mm(goal)[0])
         if not np.isfinite(mapped):
             mapped = z_air - m.clearance_mm  # off the map: search from clearance_mm below the travel height
-        fast = z_air - (mapped + m.approach_mm)
-        if fast > 0.5 and robot.move_until_contact(DOWN, m.air_speed_mm_s, p.contact_threshold_n, fast):
-            stats.early_contacts += 1  # the body is above where the map says: touched at the threshold, press from here
+        z_from = z_air
+        for _ in range(m.max_rises + 1):
+            fast = z_from - (mapped + m.approach_mm)
+            if not (fast > 0.5 and robot.move_until_contact(DOWN, m.air_speed_mm_s, p.contact_threshold_n, fast)):
+                break
+            if self._touch_confirmed():
+                stats.early_contacts += 1  # the body is above where the map says: pressed from where it was touched again
+                return
+            stats.false_touches += 1  # nothing there: on down from here, on the fresh zero
+            z_from = float(probe_position(self.rig)[2])
         else:
-            slow = probe_position(self.rig)[2] - (mapped - m.search_below_mm)
-            if not robot.move_until_contact(DOWN, p.descend_speed_mm_s, p.contact_threshold_n, slow):
-                stats.missed_contacts += 1
-                raise ContactLost(
-                    f"no contact within {m.search_below_mm:g} mm below the mapped surface ({mapped:.1f} mm) at {np.round(goal, 1).tolist()}"
-                )
-        pressed(self.rig, p)
+            raise ContactLost(f"{m.max_rises + 1} touches on the way down to {np.round(goal, 1).tolist()} that the slow approach did not find again")
+        slow = probe_position(self.rig)[2] - (mapped - m.search_below_mm)
+        if not robot.move_until_contact(DOWN, p.descend_speed_mm_s, p.contact_threshold_n, slow):
+            stats.missed_contacts += 1
+            raise ContactLost(f"no contact within {m.search_below_mm:g} mm below the mapped surface ({mapped:.1f} mm) at {np.round(goal, 1).tolist()}")
+
+    def _touch_confirmed(self) -> bool:
+        """After a touch on the fast part: back off ``approach_mm``, zero the sensor there, come down slowly over twice that.
+
+        A touch at the threshold is at most a few mm deep (2 N is 1.9 mm into the hard profile's
+        softest tissue), so the back-off leaves the body and the zero is taken in the air. True:
+        touched again (the body is there; the probe stops at the threshold, as after the slow part).
+        False: no body where the fast part stopped; the probe is in the air on a fresh zero.
+        """
+        m, p = self.motion, self.motion.press
+        robot = self.rig.robot
+        robot.move_linear(probe_down_pose(probe_position(self.rig) + np.array([0.0, 0.0, m.approach_mm])), m.air_speed_mm_s, m.accel_mm_s2)
+        robot.settle(p.average_s)
+        robot.zero_force_sensor()
+        return robot.move_until_contact(DOWN, p.descend_speed_mm_s, p.contact_threshold_n, 2.0 * m.approach_mm)
 
 
 def slide_rise_mm(surface: BodySurface | None, a_xy: np.ndarray, b_xy: np.ndarray, band_mm: float) -> float | None:

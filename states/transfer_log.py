@@ -25,7 +25,8 @@ class TransferStats(BaseModel):
     slides: int = Field(0, description="moves in contact with the force held")
     lifts: int = Field(0, description="moves through the air over the mapped body")
     air_touches: int = Field(0, description="touches during a move in the air (the body higher than mapped): rose and went on")
-    early_contacts: int = Field(0, description="touch-downs above approach_mm over the mapped surface (stopped at the threshold)")
+    early_contacts: int = Field(0, description="touch-downs above approach_mm over the mapped surface, found again by the slow approach")
+    false_touches: int = Field(0, description="touches on the fast way down that the slow approach did not find again (sensor drift in the air)")
     missed_contacts: int = Field(0, description="no contact within search_below_mm below the mapped surface")
     peak_force_n: float = Field(0.0, description="highest zeroed force norm during any transfer")
     peak_slide_force_n: float = 0.0

@@ -14,6 +14,7 @@ from liverfsm.context import Context
 from liverfsm.drivers.base import Calibration, Rig, RobotTick
 from liverfsm.drivers.sim.backend import SimSettings, make_sim_rig
 from liverfsm.drivers.sim.phantom import PhantomSpec
+from liverfsm.drivers.sim.profiles import sim_profile
 from liverfsm.drivers.sim.robot import ArmParams, SimArm, SimRobot
 from liverfsm.geometry import probe_down_pose
 from liverfsm.states.body_surface import BodySurface, camera_surface
@@ -200,3 +201,35 @@ def test_sweeps_up_the_line_slide_between_them_whatever_the_rounding() -> None:
     assert np.all(np.diff(tour) < 0)
     assert np.abs(np.diff(tour)).sum() + 9 * 20.0 > 1.2 * np.abs(starts - ends).sum()
     assert sweep_order([5.0, 1.0, 5.0, 3.0]) == [1, 3, 0, 2]  # equal centres keep the given order
+
+
+def test_the_way_back_from_the_camera_view_touches_down_through_the_hard_sensors_drift() -> None:
+    """SurfaceRegister's way back: from 300 mm above the body, on the sensor zeroed up there.
+
+    The hard profile's F/T sensor (0.8 N noise, 0.15 N/sqrt(s) drift) can read the touch-down
+    threshold in the air on so long a way down; on these seeds it did, and the probe pressed
+    100 steps into the air (hard seed 6200's abort). A touch on the fast part is now checked by
+    backing off, zeroing and coming down slowly: every way back ends on the body at the force.
+    """
+    arm_params = sim_profile("hard").arm
+    false_touches = 0
+    for seed in (0, 18, 35):  # 3 of 40 seeds whose way back stopped in the air before the check
+        arm = SimArm(EllipticCylinder(a_mm=130.0, b_mm=170.0), arm_params, seed, probe_down_pose(np.array([0.0, 30.0, 200.0])))
+        clock, scope = VirtualClock(), CancelScope()
+        recorder = TipRecorder(arm)
+        robot = SimRobot(arm, clock, scope, Watchdogs([recorder], scope))
+        rig = Rig(robot=robot, camera=None, probe=None, clock=clock, calibration=Calibration())  # type: ignore[arg-type]
+        touch_down(rig, PressParams())
+        moves = moves_on(rig, sampled_map())
+        back = robot.tcp_pose()[:3, 3].copy()
+        moves.clear_body()
+        robot.move_linear(probe_down_pose(np.array([60.0, 0.0, 500.0])), 30.0, 100.0)  # the camera view
+        recorder.force_n.clear()
+        moves.to(back[0], back[1])
+        stats = moves.log.section.states["-"]
+        assert stats.missed_contacts == 0 and stats.early_contacts == 0  # the map is right: nothing was there early
+        false_touches += stats.false_touches
+        assert arm.contact_force_n() == pytest.approx(20.0, abs=1.5), f"seed {seed}"
+        assert float(np.linalg.norm(robot.tcp_pose()[:2, 3] - back[:2])) < 0.5
+        assert max(recorder.force_n) < 30.0
+    assert false_touches >= 3  # each of them read a touch in the air, and went on down
