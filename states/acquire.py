@@ -2,8 +2,8 @@
 H_US (paper Algorithm 3).
 
 The sweep runs from one end to the other through p_branch, stop-and-shoot, holding the
-contact force. A side stops early when the probe leaves the body (the image goes dark) or,
-if asked, when the HV area collapses. The volume's geometry comes from the sweep's poses
+contact force. A side stops early when the probe leaves the body (the image goes dark, or
+the next point has no skin under it to press on) or, if asked, when the HV area collapses. The volume's geometry comes from the sweep's poses
 (slice spacing L/(n-1), origin half the image width to the side of w0), built by
 :func:`liverfsm.vision.volume.stack_masks`.
 """
@@ -21,7 +21,7 @@ from liverfsm.drivers.base import Rig, UsFrame
 from liverfsm.fan import FanGeometry
 from liverfsm.geometry import probe_down_pose
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, settled_frame
+from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, settled_frame
 from liverfsm.states.recording import liver_recording
 from liverfsm.vision.segment import make_segmenter, segment_frame
 from liverfsm.vision.volume import stack_masks
@@ -106,7 +106,14 @@ class Acquire(State[AcquireParams]):
         seen_hv = False
         moves = BodyMoves(ctx, p.motion)
         for x in xs:
-            moves.to(x, centre[1])
+            try:
+                moves.to(x, centre[1])
+            except ContactLost as exc:  # past the body's edge: no skin under the probe to press on
+                ctx.log(f"no contact at x {x - centre[0]:+.1f} mm: {exc}", level="DEBUG")
+                if out.kept_x:
+                    out.stopped.append(f"+x side at {x - centre[0]:+.1f} mm (no contact: off the body)")
+                    break
+                continue
             frame = settled_frame(rig, p.motion)
             dark = float(frame.image[frame.signal_mask()].mean()) < p.dark_level
             mask = segment_frame(segmenter, frame)

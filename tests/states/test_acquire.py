@@ -23,12 +23,12 @@ SLAB = EllipticSlab(top_mm=100.0, centre_xy_mm=(460.0, 40.0), semi_axes_mm=(120.
 VESSEL = Vessel(point_mm=(460.0, 40.0, 74.0), direction=(1.0, 0.15, 0.0), radius_mm=5.0)
 
 
-def acquire_at_branch(**params: Any):
-    stub = stub_rig(SLAB, (460.0, 40.0, 110.0), vessel=VESSEL)
+def acquire_at_branch(slab: EllipticSlab = SLAB, **params: Any):
+    stub = stub_rig(slab, (460.0, 40.0, 110.0), vessel=VESSEL)
     pressed_on(stub.rig)
     p_branch = stub.rig.robot.tcp_pose()[:3, 3].copy()  # where Centralize left the probe
     state = Acquire("Acquire", AcquireParams(segmenter="classical", **params))
-    outcome, ctx = run_state(state, stub, {"body_surface": SLAB.map(), "p_branch": p_branch})
+    outcome, ctx = run_state(state, stub, {"body_surface": slab.map(), "p_branch": p_branch})
     return outcome, ctx, p_branch
 
 
@@ -69,3 +69,15 @@ def test_a_sweep_that_sees_only_dark_frames_is_too_few_and_stacks_nothing() -> N
     assert outcome == "too_few"
     assert ctx.get("acquired_slices") == 0
     assert "h_us" not in ctx and "acquisition" not in ctx
+
+
+def test_a_sweep_past_the_body_edge_stops_that_side_and_keeps_the_frames_on_the_body() -> None:
+    """The slab ends at x = 475 mm, inside the 430-490 mm sweep: the +x side stops at the edge
+    (no skin to press on), the frames before it make the volume."""
+    edge = EllipticSlab(top_mm=100.0, centre_xy_mm=(355.0, 40.0), semi_axes_mm=(120.0, 80.0))
+    outcome, ctx, _ = acquire_at_branch(edge)
+    assert outcome == "done"
+    a: Acquisition = ctx.get("acquisition")
+    assert 32 <= a.frames < 64 and a.x_range_mm[0] == pytest.approx(430.0)
+    assert 470.0 <= a.x_range_mm[1] <= 476.0
+    assert len(a.stopped_early) == 1 and a.stopped_early[0].startswith("+x side") and "off the body" in a.stopped_early[0]
