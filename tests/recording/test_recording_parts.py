@@ -5,6 +5,9 @@ sinks (file + live viewer over gRPC), the 3D eye's framing and focus, the missio
 from __future__ import annotations
 
 import io
+import json
+import os
+import signal
 import socket
 import subprocess
 import time
@@ -13,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import SimpleITK as sitk
+from pydantic import BaseModel
 
 from liverfsm.drivers.base import RobotTick
 from liverfsm.geometry import T_probe_from_image
@@ -94,8 +98,9 @@ def test_review_prints_states_trips_and_targets(tmp_path: Path) -> None:
     s = Summary(mission="liver_followup", outcome="aborted", final_state="Aborted", exit_code=1, reason="watchdog")
     s.states = [StateRecord(name="Contact", outcome="done", attempts=1, duration_s=27.3, wall_s=0.4), StateRecord(name="Acquire", outcome="abort (watchdog)", attempts=2, duration_s=3.5)]
     s.trips = [{"monitor": "force_limit", "value": 41.2, "limit": 35.0, "t_s": 30.1, "detail": "contact force 41.2 N > 35 N"}]
-    s.targets = [{"index": 0, "error_mm": 1.25, "found": True, "truth_mm": [1.0, 2.0, 3.0], "sweep": list(range(20))}]
     rec = RunRecorder(tmp_path, s, record=False)
+    rec.set_section("registration", {"method": "chamfer", "after": {"dice": 0.61}})
+    rec.set_section("targets", [{"index": 0, "error_mm": 1.25, "found": True, "truth_mm": [1.0, 2.0, 3.0], "sweep": list(range(20))}])
     rec.close()
     out = io.StringIO()
     assert review(tmp_path, open_viewer=False, out=out) == 0
@@ -103,7 +108,38 @@ def test_review_prints_states_trips_and_targets(tmp_path: Path) -> None:
     assert "outcome aborted" in text and "Contact" in text and "27.30 s" in text and "x2" in text
     assert "force_limit: 41.2 > 35" in text
     assert "error_mm" in text and "1.25" in text and "sweep" not in text  # long lists left out of the table
+    assert text.index("registration:") < text.index("  after.dice: 0.61") < text.index("targets (1):")  # in the order reported
+    # an older summary.json, whose core declared the two sections, empty when not reported
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    (tmp_path / "summary.json").write_text(json.dumps({**doc, "targets": [], "registration": None}))
+    out = io.StringIO()
+    review(tmp_path, open_viewer=False, out=out)
+    assert "targets" not in out.getvalue() and "registration" not in out.getvalue()
     assert "no recording" in text
+
+
+class _Target(BaseModel):
+    index: int
+    error_mm: float
+
+
+def test_sections_read_back_as_their_models_and_never_replace_the_core_fields(tmp_path: Path) -> None:
+    rec = RunRecorder(tmp_path, Summary(mission="t"), record=False)
+    rec.set_section("targets", [_Target(index=0, error_mm=1.5), _Target(index=1, error_mm=0.25)])
+    rec.set_section("hover", {"index": 7, "error_mm": 2.0})
+    with pytest.raises(ValueError, match="'outcome' is a field of the run's summary"):
+        rec.set_section("outcome", "success")
+    rec.close()
+    doc = json.loads((tmp_path / "summary.json").read_text())
+    assert doc["outcome"] == "running" and list(doc)[-2:] == ["targets", "hover"]  # sections after the core's fields
+    s = Summary.model_validate(doc)
+    assert s.section_list("targets", _Target) == [_Target(index=0, error_mm=1.5), _Target(index=1, error_mm=0.25)]
+    assert s.section("hover", _Target) == _Target(index=7, error_mm=2.0)
+    assert s.section("registration", _Target) is None and s.section_list("registration", _Target) == []
+    with pytest.raises(ValueError, match="not a list"):
+        s.section_list("hover", _Target)
+    with pytest.raises(ValueError, match="error_mm"):
+        Summary.model_validate({**doc, "hover": {"index": 7}}).section("hover", _Target)
 
 
 def test_display_detection() -> None:
@@ -121,7 +157,11 @@ def _free_port() -> int:
 def test_live_viewer_gets_a_sink_beside_the_file(tmp_path: Path) -> None:
     """--viewer ADDR: the recording streams to a gRPC server and run.rrd is still complete."""
     port = _free_port()
-    server = subprocess.Popen([str(RERUN), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    # its own process group: the `rerun` script starts the viewer binary as a child, which a
+    # terminate() of the script alone would leave running after the test
+    server = subprocess.Popen(
+        [str(RERUN), "--serve-grpc", "--port", str(port)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     try:
         deadline = time.monotonic() + 20
         while time.monotonic() < deadline:
@@ -133,7 +173,7 @@ def test_live_viewer_gets_a_sink_beside_the_file(tmp_path: Path) -> None:
         rec.log_text("hello viewer")
         rec.close()
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=10)
     texts = [text for _, text in Rrd(tmp_path / "run.rrd").texts()]
     assert texts == ["hello viewer"]
