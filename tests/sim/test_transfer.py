@@ -46,9 +46,9 @@ class TipRecorder(Monitor):
         return None
 
 
-def cylinder_rig(start=(0.0, 90.0, 135.0)) -> tuple[Rig, SimArm, TipRecorder]:
+def cylinder_rig(start=(0.0, 90.0, 135.0), params: ArmParams = QUIET, seed: int = 0) -> tuple[Rig, SimArm, TipRecorder]:
     body = EllipticCylinder(a_mm=130.0, b_mm=170.0)
-    arm = SimArm(body, QUIET, 0, probe_down_pose(np.array(start, dtype=float)))
+    arm = SimArm(body, params, seed, probe_down_pose(np.array(start, dtype=float)))
     clock, scope = VirtualClock(), CancelScope()
     recorder = TipRecorder(arm)
     robot = SimRobot(arm, clock, scope, Watchdogs([recorder], scope))
@@ -214,11 +214,8 @@ def test_the_way_back_from_the_camera_view_touches_down_through_the_hard_sensors
     arm_params = sim_profile("hard").arm
     false_touches = 0
     for seed in (0, 18, 35):  # 3 of 40 seeds whose way back stopped in the air before the check
-        arm = SimArm(EllipticCylinder(a_mm=130.0, b_mm=170.0), arm_params, seed, probe_down_pose(np.array([0.0, 30.0, 200.0])))
-        clock, scope = VirtualClock(), CancelScope()
-        recorder = TipRecorder(arm)
-        robot = SimRobot(arm, clock, scope, Watchdogs([recorder], scope))
-        rig = Rig(robot=robot, camera=None, probe=None, clock=clock, calibration=Calibration())  # type: ignore[arg-type]
+        rig, arm, recorder = cylinder_rig((0.0, 30.0, 200.0), arm_params, seed)
+        robot = rig.robot
         touch_down(rig, PressParams())
         moves = moves_on(rig, sampled_map())
         back = robot.tcp_pose()[:3, 3].copy()
