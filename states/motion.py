@@ -198,8 +198,9 @@ class BodyMoves:
             left = goal - here[:2]
             distance = float(np.hypot(*left))
             touched = distance > 0.05 and robot.move_until_contact(np.array([*(left / distance), 0.0]), m.air_speed_mm_s, p.contact_threshold_n, distance)
-            if not touched and float(np.linalg.norm(robot.contact_force_n())) <= p.contact_threshold_n:
-                break
+            quiet = float(np.linalg.norm(robot.contact_force_n())) <= p.contact_threshold_n
+            if not touched and (quiet or average_force_n(self.rig, p.average_s) <= p.contact_threshold_n):
+                break  # one sample over the threshold is the sensor's noise (0.8 N per axis on hard) unless the average agrees
             stats.air_touches += 1  # the body is higher than mapped here: rise and go on
             z_air = probe_position(self.rig)[2] + m.clearance_mm
             robot.move_linear(probe_down_pose(np.array([*probe_position(self.rig)[:2], z_air])), *air)

@@ -207,13 +207,15 @@ def test_the_way_back_from_the_camera_view_touches_down_through_the_hard_sensors
     """SurfaceRegister's way back: from 300 mm above the body, on the sensor zeroed up there.
 
     The hard profile's F/T sensor (0.8 N noise, 0.15 N/sqrt(s) drift) can read the touch-down
-    threshold in the air on so long a way down; on these seeds it did, and the probe pressed
+    threshold in the air on so long a way down; on seeds 0, 18 and 35 it did, and the probe pressed
     100 steps into the air (hard seed 6200's abort). A touch on the fast part is now checked by
-    backing off, zeroing and coming down slowly: every way back ends on the body at the force.
+    backing off, zeroing and coming down slowly. On seed 143 single samples over the threshold
+    after the travel counted as four touches in the air; an air touch now needs the averaged force
+    to agree. Every way back ends on the body at the force.
     """
     arm_params = sim_profile("hard").arm
     false_touches = 0
-    for seed in (0, 18, 35):  # 3 of 40 seeds whose way back stopped in the air before the check
+    for seed in (0, 18, 35, 143):  # 4 of the 13 of 200 seeds whose way back failed before the checks
         rig, arm, recorder = cylinder_rig((0.0, 30.0, 200.0), arm_params, seed)
         robot = rig.robot
         touch_down(rig, PressParams())
