@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Protocol
+from typing import Callable, Protocol
 
 
 class Clock(Protocol):
@@ -19,7 +19,12 @@ class Clock(Protocol):
         """Let ``seconds`` of mission time pass."""
 
     def account(self, seconds: float) -> None:
-        """Count ``seconds`` of computation the clock did not see (a virtual clock adds them)."""
+        """Count ``seconds`` of computation the clock did not see (a virtual clock adds them).
+
+        Called by the computing state's thread after the work (a registration, a surface fit),
+        between driver calls; it may raise :class:`~liverfsm.cancel.Cancelled` (a watchdog trip
+        inside that time on the twin, see :meth:`VirtualClock.run_during_computation`).
+        """
 
 
 class WallClock:
@@ -46,6 +51,18 @@ class VirtualClock:
         self._t = float(start_s)
         self._lock = threading.Lock()
         self.count_computation = count_computation
+        self._run_for: Callable[[float], None] | None = None
+
+    def run_during_computation(self, run_for_s: Callable[[float], None]) -> None:
+        """Let accounted computation time pass through ``run_for_s(seconds)`` instead of a jump.
+
+        The twin installs its robot's control loop here (``SimRobot.hold``): a real controller
+        keeps holding the probe, and the force monitors keep sampling, while the PC computes,
+        so a fault inside a computation fires at its time and a trip lands where it would on
+        the bench. ``run_for_s`` advances this clock by ``seconds``; it raises to stop the
+        computing state (a trip: :class:`~liverfsm.cancel.Cancelled`).
+        """
+        self._run_for = run_for_s
 
     def now(self) -> float:
         with self._lock:
@@ -62,11 +79,15 @@ class VirtualClock:
             self.advance(seconds)
 
     def account(self, seconds: float) -> None:
-        """Computation (a registration) takes the patient's time too: advance by it.
+        """Computation (a registration) takes the patient's time too: advance by it, through
+        :meth:`run_during_computation`'s control loop when one is installed.
 
         Off (``count_computation=False``) the simulated run no longer depends on how fast the
         machine computed: the force sensor drifts with mission time, so a clock advanced by
         wall time renders other frames on a loaded machine.
         """
         if seconds > 0 and self.count_computation:
-            self.advance(seconds)
+            if self._run_for is None:
+                self.advance(seconds)
+            else:
+                self._run_for(seconds)

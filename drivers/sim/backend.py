@@ -72,7 +72,8 @@ class SimSettings(BaseModel):
     probe_frame_rate_hz: float = Field(20.0, gt=0, le=200, description="rate the probe delivers frames at")
     probe_max_wait_s: float = Field(5.0, gt=0, description="longest a probe read waits for a new frame")
     count_computation: bool = Field(
-        True, description="advance the mission clock by computations' wall time (a registration: the patient waits); "
+        True, description="advance the mission clock by computations' wall time (a registration: the patient waits; "
+        "the arm holds its pose and the watchdogs sample through it); "
         "false makes a run independent of the machine's speed (the evaluation)",
     )
     label_acquisitions: bool = Field(
@@ -283,6 +284,7 @@ def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs
         slip=slip,
     )
     robot = SimRobot(arm, clock, scope, watchdogs)
+    clock.run_during_computation(robot.hold)  # the controller holds the probe, the watchdogs sample
     faults = FaultSchedule(settings.faults)
     camera = SimCamera(
         CameraRenderer(world.phantom, profile.camera, seed=seed * 1000 + _STREAM_CAMERA),

@@ -3,7 +3,8 @@
 :class:`SimRobot` implements :class:`liverfsm.drivers.base.Robot`: every move is sampled at
 the 500 Hz control tick (one ``set_pose`` + ``advance`` + clock step per tick), the cancel
 scope is checked and the watchdogs see a :class:`RobotTick` on every tick, so a trip stops
-the arm within that tick. The per-tick work is plain float arithmetic (no pydantic objects,
+the arm within that tick. The ticks go on, at the commanded pose, through the mission time a
+state's computation takes (:meth:`SimRobot.hold`), as a UR5e's controller does. The per-tick work is plain float arithmetic (no pydantic objects,
 few NumPy calls) so a 3.6 s move simulates in a few tens of milliseconds.
 
 Force convention (everywhere in this module): forces are those the environment exerts ON the
@@ -40,8 +41,10 @@ class SimRobot:
     clock, hand the watchdogs a :class:`RobotTick`, check the cancel scope. A trip (or a
     timeout, or a signal) therefore stops the arm where it is within that tick and raises
     :class:`liverfsm.cancel.Cancelled`; a protective stop raises :class:`ProtectiveStop`.
-    ``fault_hook`` (the rig's fault schedule) is called with the clock time on each tick
-    while it is set.
+    ``fault_hook`` (the rig's fault schedule) is called with each tick's time before the arm
+    advances to it, so a fault that starts at ``t`` is in the first sample at or after ``t``.
+    A state's computation time (:meth:`hold`) ticks too: the controller does not stop while the
+    PC computes.
 
     The safety caps (:mod:`liverfsm.drivers.safety`) hold here whatever the caller asks: a
     move faster than the free-space cap is refused, a move that starts in contact (or holds
@@ -245,6 +248,25 @@ class SimRobot:
 
     sleep = settle
 
+    def hold(self, seconds: float) -> None:
+        """Let ``seconds`` of a state's computation pass with the controller running (its clock's
+        :meth:`~liverfsm.clock.VirtualClock.account`, a registration or a surface fit, comes here).
+
+        A UR5e holds its commanded pose and our monitors keep sampling while the PC computes:
+        the arm ticks at the commanded pose, so the contact model keeps producing forces (drift,
+        noise, a scheduled fault at its time) and the watchdogs see every tick. A trip raises
+        :class:`~liverfsm.cancel.Cancelled` at its tick (the clock stands there) and a protective
+        stop :class:`ProtectiveStop`, as in any motion; the computing state then ends on its
+        thread and the mission routes to its safe state, as the cancelled token does on the bench.
+        The part of ``seconds`` short of a whole tick passes without a sample.
+        """
+        end_s = self.clock.now() + seconds
+        self._catch_up()
+        T = self.arm.pose()
+        for _ in range(int(seconds / self._dt + 1e-9)):
+            self._tick(T, 0.0)
+        self._idle(max(0.0, end_s - self.clock.now()))
+
     def close(self) -> None:
         self.stop()
 
@@ -252,12 +274,12 @@ class SimRobot:
     def _tick(self, T: np.ndarray, speed_mm_s: float) -> None:
         arm = self.arm
         arm.set_pose(T)
+        if self.fault_hook is not None:  # the faults of this tick's time act on its sample
+            self.fault_hook(self.clock.now() + self._dt)
         arm.advance(self._dt)
         self.clock.advance(self._dt)
         now = self.clock.now()
         self._last_t = now
-        if self.fault_hook is not None:
-            self.fault_hook(now)
         if speed_mm_s > self._contact_cap and arm._normal_n > self._in_contact_n and not arm.protective_stop:
             arm.trigger_protective_stop(
                 f"protective stop: touched at {speed_mm_s:.0f} mm/s > safety cap {self._contact_cap:g} mm/s in contact"

@@ -76,15 +76,26 @@ def test_profiles_order_the_difficulty():
 
 
 def test_computation_time_counts_on_the_mission_clock_unless_switched_off():
-    """The evaluation switches it off: a registration's wall time must not change the frames after it."""
-    counted, _ = build(seed=1, phantom=COARSE)
+    """The evaluation switches it off: a registration's wall time must not change the frames after it.
+
+    Counted, the controller runs through it: the arm holds its pose and the watchdogs see a
+    sample on every control tick (2 ms) of the computation's time."""
+    counted, dogs = build(seed=1, phantom=COARSE)
+    ticks: list[float] = []
+    dogs.listen(lambda s: ticks.append(s.t_s))
+    pose = counted.robot.tcp_pose()
     t0 = counted.clock.now()
     counted.clock.account(12.5)
     assert counted.clock.now() == pytest.approx(t0 + 12.5)
-    fixed, _ = build(seed=1, phantom=COARSE, count_computation=False)
+    assert len(ticks) == 6250 and ticks[0] == pytest.approx(t0 + 0.002) and ticks[-1] == pytest.approx(t0 + 12.5)
+    np.testing.assert_allclose(counted.robot.tcp_pose(), pose)
+    assert not dogs.trips
+    fixed, dogs = build(seed=1, phantom=COARSE, count_computation=False)
+    dogs.listen(lambda s: ticks.append(s.t_s))
+    ticks.clear()
     t0 = fixed.clock.now()
     fixed.clock.account(12.5)
-    assert fixed.clock.now() == t0
+    assert fixed.clock.now() == t0 and not ticks
 
 
 def test_settings_are_strict_and_overrides_apply():

@@ -85,7 +85,7 @@ def test_schedule_fires_in_its_state_after_the_delay():
 # -- each fault on the rig ------------------------------------------------------------------
 
 from liverfsm.cancel import Cancelled, CancelScope, CancelToken  # noqa: E402
-from liverfsm.drivers.base import ProtectiveStop  # noqa: E402
+from liverfsm.drivers.base import ForceHold, ProtectiveStop  # noqa: E402
 from liverfsm.drivers.monitors import (  # noqa: E402
     BlackFrames,
     BlackFramesParams,
@@ -142,6 +142,49 @@ def test_force_spike_trips_the_force_limit_only_in_its_state():
     rig.robot.scope.enter(CancelToken())  # the engine's fresh token for the next state
     robot.move_linear(probe_down_pose(robot.tcp_pose()[:3, 3] + [0, 0, 10.0]), 20.0, 100.0)
     assert np.linalg.norm(robot.contact_force_n()) < 5.0
+
+
+TICK_S = 0.002  # the twin's control period (ArmParams.tick_s)
+
+
+def test_a_force_spike_during_a_computation_trips_within_a_control_period_of_its_onset():
+    """The controller runs while a state computes (``clock.account``: a registration, a surface fit):
+    the arm holds the probe pressed on the body, the watchdogs sample every tick, and a spike
+    0.5 s into a 2 s computation trips the force limit within one control period of its onset.
+    The clock stops at the trip: the rest of the computation's time never passes."""
+    limit = ForceLimit("force_limit", ForceLimitParams(max_force_n=35.0))  # the liver mission's
+    rig, dogs = rig_with(["force_spike@Register+0.5"], monitors=[limit])
+    c = apply(rig.world.T_base_from_phantom, rig.world.phantom.confluence_mm)
+    rig.robot.move_linear(probe_down_pose(np.array([c[0], c[1], 260.0])), 50.0, 200.0)
+    rig.robot.zero_force_sensor()
+    assert rig.robot.move_until_contact(np.array([0.0, 0.0, -1.0]), 10.0, 1.0, 200.0)
+    rig.robot.move_linear(rig.robot.tcp_pose(), 10.0, 100.0, hold_force=ForceHold(target_n=20.0))
+    samples: list[tuple[float, float]] = []
+    dogs.listen(lambda s: samples.append((s.t_s, float(np.linalg.norm(s.force_n)))))
+    held = rig.robot.tcp_pose()
+    rig.set_active_state("Register")
+    onset_s = rig.clock.now() + 0.5
+    with pytest.raises(Cancelled) as exc:
+        rig.clock.account(2.0)
+    assert exc.value.reason.monitor == "force_limit"
+    trip = dogs.trips[0]
+    assert 0.0 <= trip.t_s - onset_s <= TICK_S + 1e-9, (trip.t_s, onset_s)
+    assert trip.value > 80.0  # the spike on top of the probe's own press
+    assert rig.clock.now() == pytest.approx(trip.t_s, abs=1e-9)
+    # before the spike: a sample of the pressed body on every tick, at the pose the arm holds
+    before = [f for t, f in samples if t < onset_s]
+    assert abs(len(before) - 0.5 / TICK_S) <= 1
+    assert min(before) > 15.0 and max(before) < 25.0  # the 20 N press held
+    np.testing.assert_allclose(rig.robot.tcp_pose(), held)
+
+
+def test_a_protective_stop_during_a_computation_stops_the_computing_state():
+    rig, _ = rig_with(["protective_stop@Register+0.3"])
+    rig.set_active_state("Register")
+    t0 = rig.clock.now()
+    with pytest.raises(ProtectiveStop, match="injected"):
+        rig.clock.account(1.0)
+    assert 0.3 <= rig.clock.now() - t0 <= 0.3 + TICK_S + 1e-9
 
 
 def test_force_spike_magnitude_is_configurable():
