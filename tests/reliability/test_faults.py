@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.engine.helpers import REPO, read_events, read_summary, rrd_verify
+from tests.engine.helpers import REPO, read_events, read_summary, rrd_verify, run_in_process
 
 MISSION = REPO / "missions" / "liver_followup.yaml"
 FORCE_LIMIT_N = 35.0  # the liver mission's force_limit watchdog
@@ -44,7 +44,7 @@ class Case:
 
 CASES = [
     Case("force_spike@Contact", ["--fault", "force_spike@Contact+2"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
-    Case("force_spike@HVSearch", ["--fault", "force_spike@HVSearch+2"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
+    Case("force_spike@HVSearch", ["--fault", "force_spike@HVSearch"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
     Case("force_spike@Centralize", ["--fault", "force_spike@Centralize"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
     Case("force_spike@Acquire", ["--fault", "force_spike@Acquire+1"], "force_limit", spike_n=SPIKE_N, trip="force_limit"),
     Case("protective_stop@Acquire", ["--fault", "protective_stop@Acquire+1"], "protective stop"),
@@ -175,11 +175,34 @@ def test_fault_ends_safe_and_recorded(name: str, fault_runs: dict[str, Case]):
             faulted = next(s for s in states if name.split("@")[1].split("=")[0].startswith(s["name"]))
             entered = next(e for e in events if e["kind"] == "state_entered" and e["state"] == faulted["name"])
             at_s = float(case.args[1].split("+")[1].split("=")[0]) if "+" in case.args[1] else 0.0
-            # the sensor reads an injected force on the tick after it lands: at most 2 ticks (+ rounding)
-            assert 0 <= trip["t_s"] - (entered["t_s"] + at_s) <= 2 * TICK_S + 1e-5, (trip, entered)
+            # the first sample at or after the spike's onset reads it: within one control period
+            # (+- the events' rounding of times to 1 us)
+            assert -1e-5 <= trip["t_s"] - (entered["t_s"] + at_s) <= TICK_S + 1e-5, (trip, entered)
             assert trip["value"] - case.spike_n <= FORCE_LIMIT_N + FORCE_MARGIN_N, trip
         # stopped within the tick: the state ends with no mission time passing after the trip
         assert r["reaction_mission_s"] <= TICK_S + 1e-9
         assert r["reaction_wall_s"] < 2.5  # at worst the engine's cancel grace (2 s)
     if case.signal_at is not None:
         assert any(e["kind"] == "signal" for e in events)
+
+
+def test_a_spike_during_hvsearchs_surface_fit_trips_at_its_onset_and_the_run_retracts(tmp_path: Path):
+    """HVSearch starts with a computation (the body surface fitted to the CT skin, accounted on
+    the mission clock): the controller runs through it, so a spike at the state's entry trips
+    the force limit within one control period, the computing state stops there (its prediction
+    is never logged) and the mission retracts."""
+    _, summary, events = run_in_process(MISSION, tmp_path / "run", ["drivers.faults=[force_spike@HVSearch]"], record=False)
+    assert [s["name"] for s in summary["states"]] == ["Contact", "HVSearch", "SafeRetract"], summary["states"]
+    assert summary["final_state"] == "Aborted" and "force_limit" in summary["reason"]
+    entered = next(e for e in events if e["kind"] == "state_entered" and e["state"] == "HVSearch")
+    trip = next(e for e in events if e["kind"] == "watchdog_trip")
+    assert trip["monitor"] == "force_limit" and trip["value"] > SPIKE_N
+    assert -1e-5 <= trip["t_s"] - entered["t_s"] <= TICK_S + 1e-5, (trip, entered)  # events round times to 1 us
+    logs = [e.get("text") or "" for e in events if e["kind"] == "log" and e.get("state") == "HVSearch"]
+    assert not any("CT-informed start" in t for t in logs), logs  # the fit's result was dropped at the trip
+    left = next(e for e in events if e["kind"] == "state_left" and e["seq"] > trip["seq"])
+    assert left["state"] == "HVSearch" and left["t_s"] - trip["t_s"] <= 1e-5  # no mission time after the trip
+    assert not any(e["kind"] == "abandoned" for e in events)  # the computing thread stopped by itself
+    retract = summary["retract"]
+    assert summary["states"][-1]["outcome"] == "done" and retract["safety_normal"] is True
+    assert retract["tcp_mm"][2] >= 300.0 - 0.5
