@@ -258,8 +258,10 @@ class SimRobot:
         :class:`~liverfsm.cancel.Cancelled` at its tick (the clock stands there) and a protective
         stop :class:`ProtectiveStop`, as in any motion; the computing state then ends on its
         thread and the mission routes to its safe state, as the cancelled token does on the bench.
-        The part of ``seconds`` short of a whole tick passes without a sample.
+        The part of ``seconds`` short of a whole tick passes without a sample. A cancelled
+        state (an abandoned worker too) passes no time: it raises before the first tick.
         """
+        self.scope.check()
         end_s = self.clock.now() + seconds
         self._catch_up()
         T = self.arm.pose()

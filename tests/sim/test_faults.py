@@ -171,6 +171,9 @@ def test_a_force_spike_during_a_computation_trips_within_a_control_period_of_its
     assert 0.0 <= trip.t_s - onset_s <= TICK_S + 1e-9, (trip.t_s, onset_s)
     assert trip.value > 80.0  # the spike on top of the probe's own press
     assert rig.clock.now() == pytest.approx(trip.t_s, abs=1e-9)
+    with pytest.raises(Cancelled):  # the cancelled state's next computation passes no time, ticks nothing
+        rig.clock.account(1.0)
+    assert rig.clock.now() == pytest.approx(trip.t_s, abs=1e-9) and len(dogs.trips) == 1
     # before the spike: a sample of the pressed body on every tick, at the pose the arm holds
     before = [f for t, f in samples if t < onset_s]
     assert abs(len(before) - 0.5 / TICK_S) <= 1
