@@ -202,6 +202,7 @@ def stub_rig(
     arm = SimArm(body if body is not None else BareTable(), QUIET, 0, probe_down_pose(np.array(start_mm, dtype=float)), table_z_mm=TABLE_Z_MM)
     clock, scope = VirtualClock(), CancelScope()
     robot = SimRobot(arm, clock, scope, Watchdogs([ForceLimit("force", ForceLimitParams())], scope))
+    clock.run_during_computation(robot.hold)  # as the twin: the arm holds and is watched while a state computes
     calibration = Calibration()
     shown = camera_bodies if camera_bodies is not None else [] if body is None else [body]
     camera = EllipseCamera(robot, calibration, shown)
