@@ -1,4 +1,5 @@
-"""Wall time of the twin's robot: a 100 mm move at 30 mm/s and a 60 mm force-held move.
+"""Wall time of the twin's robot: a 100 mm move at 30 mm/s, a 60 mm force-held move, and 10 s of
+a state's computation held on the body (``clock.account``: the control loop ticks through it).
 
 Run: .venv/bin/python benchmarks/sim_robot.py   (prints medians over repeats)
 The target: a 100 mm move (3.63 s on the virtual clock, 1817 ticks) in well under 50 ms.
@@ -48,7 +49,9 @@ def make() -> tuple[SimRobot, VirtualClock]:
     ]
     arm = SimArm(Cylinder(), ArmParams(), 0, probe_down_pose(np.array([400.0, -30.0, 300.0])))
     clock = VirtualClock()
-    return SimRobot(arm, clock, scope, Watchdogs(monitors, scope)), clock
+    robot = SimRobot(arm, clock, scope, Watchdogs(monitors, scope))
+    clock.run_during_computation(robot.hold)  # as the twin's rig (drivers/sim/backend.py)
+    return robot, clock
 
 
 def main() -> None:
@@ -84,6 +87,15 @@ def main() -> None:
     virt = statistics.median(v for _, v, _ in held)
     cpu = statistics.median(c for _, _, c in held)
     print(f"60 mm force-held move at 10 mm/s: {virt:.3f} s virtual, median wall {wall * 1e3:.1f} ms, CPU {cpu * 1e3:.1f} ms")
+
+    computing = []
+    for _ in range(5):
+        w0, c0 = time.perf_counter(), time.process_time()
+        clock.account(10.0)  # a 10 s registration, the probe held on the body
+        computing.append((time.perf_counter() - w0, time.process_time() - c0))
+    wall = statistics.median(w for w, _ in computing)
+    cpu = statistics.median(c for _, c in computing)
+    print(f"10 s of computation held on the body (5000 ticks): median wall {wall * 1e3:.1f} ms, CPU {cpu * 1e3:.1f} ms ({cpu / 5000 * 1e6:.1f} us CPU per tick)")
 
 
 if __name__ == "__main__":
