@@ -6,7 +6,8 @@ scope is checked and the watchdogs see a :class:`RobotTick` on every tick, so a 
 the arm within that tick. The ticks go on, at the commanded pose, through the mission time a
 state's computation takes (:meth:`SimRobot.hold`), as a UR5e's controller does. The per-tick
 work is plain float arithmetic (no pydantic objects, few NumPy calls) so a 3.6 s move
-simulates in a few tens of milliseconds (a held second of computation: a few ms CPU; benchmarks/sim_robot.py).
+simulates in a few tens of milliseconds and a held second of computation in a few
+milliseconds of CPU (benchmarks/sim_robot.py).
 
 Force convention (everywhere in this module): forces are those the environment exerts ON the
 probe, in the base frame. Pressing down on the body therefore reads a positive z force.
