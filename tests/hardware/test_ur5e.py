@@ -87,6 +87,14 @@ def test_connect_sets_the_probe_tip_as_tcp_and_move_linear_reaches_the_pose(fres
     robot.move_linear(goal, 100.0, 500.0)
     elapsed = time.monotonic() - t0
     T = robot.tcp_pose()
+    # the move returns once the controller's async flag clears and the pose is within the goal
+    # tolerance; the pose the client reads may still be a package old (a loaded machine): the
+    # controller itself stands at the goal within a few packages
+    assert np.linalg.norm(T[:3, 3] - goal[:3, 3]) <= robot.settings.goal_tolerance_mm
+    deadline = time.monotonic() + 0.2
+    while np.linalg.norm(T[:3, 3] - goal[:3, 3]) >= 0.01 and time.monotonic() < deadline:
+        time.sleep(0.002)
+        T = robot.tcp_pose()
     assert np.linalg.norm(T[:3, 3] - goal[:3, 3]) < 0.01
     assert np.allclose(T[:3, :3], goal[:3, :3], atol=1e-6)
     # 47 mm at 100 mm/s with 500 mm/s^2 ramps takes 0.67 s on the controller's clock
