@@ -15,16 +15,16 @@ from pathlib import Path
 import pytest
 
 from liverfsm.cli import main
-from tests.test_typing import REPO, mypy_errors
+from tests.test_typing import REPO
 
 DOC = REPO / "docs" / "writing-a-state.md"
 
 
-def _block(lang: str) -> str:
-    """The first fenced ``lang`` block of the page."""
-    found = re.search(rf"^```{lang}\n(.*?)^```$", DOC.read_text(), re.S | re.M)
-    assert found is not None, f"{DOC} has no {lang} block"
-    return found.group(1)
+def _block(lang: str, index: int = 0) -> str:
+    """The fenced ``lang`` block number ``index`` of the page."""
+    found = re.findall(rf"^```{lang}\n(.*?)^```$", DOC.read_text(), re.S | re.M)
+    assert len(found) > index, f"{DOC} has no {lang} block number {index}"
+    return str(found[index])
 
 
 @pytest.fixture()
@@ -62,8 +62,21 @@ def test_the_skeleton_lists_and_type_checks(skeleton: Path, monkeypatch: pytest.
     rules = json.loads(capsys.readouterr().out)["$defs"]["StateSpec"]["allOf"]
     consts = [r["if"]["properties"]["plugin"]["const"] for r in rules]
     assert schema == 0 and "hover:Hover" in consts and "safe_retract" in consts and len(consts) == len(set(consts))
-    errors = [line for line in mypy_errors(extra=[(skeleton / "hover.py", "hover")]) if ": error:" in line]
-    assert not errors, "\n".join(errors)
+    assert main(["typecheck", str(skeleton / "hover.py")]) == 0, capsys.readouterr()
+    assert "typecheck: 0 error(s) in 1 file(s)" in capsys.readouterr().err
+
+
+def test_typecheck_reports_a_wrong_param_type_in_the_users_file_only(skeleton: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    broken = skeleton / "hover.py"
+    source = broken.read_text()
+    assert "T_base_from_tcp[2, 3] += p.lift_mm" in source
+    broken.write_text(source.replace("T_base_from_tcp[2, 3] += p.lift_mm", "T_base_from_tcp[2, 3] += p.lift_mm.upper()"))
+    assert main(["typecheck", str(broken)]) == 1
+    captured = capsys.readouterr()
+    errors = [line for line in captured.out.splitlines() if ": error:" in line]
+    assert len(errors) == 1 and '"float" has no attribute "upper"' in errors[0], captured.out
+    assert errors[0].split(":")[0].endswith("hover.py") and "typecheck: 1 error(s) in 1 file(s)" in captured.err
+    assert main(["typecheck", str(skeleton / "hover.yaml")]) == 2 and "not a Python file" in capsys.readouterr().err
 
 
 def test_a_rig_state_under_a_backend_without_a_rig_is_refused_where_it_is_named(skeleton: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -73,3 +86,13 @@ def test_a_rig_state_under_a_backend_without_a_rig_is_refused_where_it_is_named(
     assert main(["validate", str(mission)]) == 2
     err = capsys.readouterr().err
     assert f"{mission}:{plugin_line}:" in err and "requires a 'rig', which backend 'none' does not provide (it provides nothing)" in err, err
+
+
+def test_the_pages_stub_rig_test_passes_on_the_skeleton(skeleton: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    code = _block("python", 1)
+    assert 'monkeypatch.syspath_prepend("path/to/mine")' in code
+    namespace: dict[str, object] = {}
+    exec(compile(code.replace("path/to/mine", str(skeleton)), str(DOC), "exec"), namespace)
+    test = namespace["test_hover_lifts_off_the_slab"]
+    assert callable(test)
+    test(monkeypatch)  # the page's assertions: Hover lifted off the pressed slab reads no force
