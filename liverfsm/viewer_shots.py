@@ -19,6 +19,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -90,14 +91,28 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _sized_viewer(folder: Path, size: tuple[int, int] = WINDOW) -> Path:
+    """An executable that starts the rerun viewer with a window of ``size``.
+
+    ViewerClient.spawn passes no window size, and the viewer opens at the size its saved app
+    state remembers, or at its default (1600 wide) on a machine where it never ran: pictures of
+    another size. The wrapper adds ``--window-size``.
+    """
+    wrapper = folder / "rerun"
+    wrapper.write_text(f'#!/bin/sh\nexec "{rerun_executable()}" --window-size {size[0]}x{size[1]} "$@"\n')
+    wrapper.chmod(0o755)
+    return wrapper
+
+
 def screenshots_at(rrd: Path, shots: Sequence[tuple[float, Path]], display: str, settle_s: float = 5.0) -> dict[Path, list[str]]:
-    """One picture per (mission time s, PNG path), the viewer paused there in the recording's own layout; returns each picture's view reports."""
+    """One picture per (mission time s, PNG path) of WINDOW's size, the viewer paused there in the recording's own layout; returns each picture's view reports."""
     from rerun.experimental import ViewerClient  # experimental API: imported where used
 
     old = os.environ.copy()
     os.environ.update(_viewer_env(display))
     try:
-        client = ViewerClient.spawn(port=_free_port(), executable_path=str(rerun_executable()), hide_welcome_screen=True, detach_process=False)
+        with tempfile.TemporaryDirectory(prefix="liverfsm-viewer-") as folder:
+            client = ViewerClient.spawn(port=_free_port(), executable_path=str(_sized_viewer(Path(folder))), hide_welcome_screen=True, detach_process=False)
     finally:
         os.environ.clear()
         os.environ.update(old)
