@@ -24,7 +24,7 @@ from pydantic import BaseModel, Field
 from liverfsm.context import Context
 from liverfsm.drivers.base import Rig, UsFrame
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, settled_frame
+from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, probe_position, settled_frame
 from liverfsm.states.path_order import visit_order
 from liverfsm.states.recording import LiverRecording, liver_recording
 
@@ -46,6 +46,7 @@ class TargetResult(BaseModel):
     images: int
     started_s: float = Field(0.0, description="mission time the state turned to this target (before moving to it)")
     frame_t_s: list[float] = Field(default_factory=list, description="capture time of each image, in poses.json order")
+    unreached: str = Field("", description="why the probe found no skin to press on at the target's point (its remaining images not taken); empty when reached")
 
 
 class Image(State[ImageParams]):
@@ -84,7 +85,12 @@ class Image(State[ImageParams]):
         poses = []
         for k in range(n):
             offset = -p.eps_mm + k * p.step_mm
-            moves.to(r[0] + offset, r[1])
+            try:
+                moves.to(r[0] + offset, r[1])
+            except ContactLost as exc:  # no skin where the map puts it (the body's edge): this target is missed, the mission goes on
+                result.unreached = str(exc)
+                ctx.log(f"target {est.index}: not reached: {exc}", level="WARN")
+                break
             frame = settled_frame(rig, p.motion)
             poses.append(_keep_frame(rec, folder, k, offset, frame))
             result.frame_t_s.append(frame.t_s)

@@ -138,7 +138,8 @@ class BodyMoves:
     :meth:`to` is the transfer every liver state moves by. A point closer than
     ``max_slide_mm`` is reached sliding in contact with the force held, following the mapped
     surface's rise, as long as the surface along the straight path stays within ``band_mm``
-    of the line between its ends and on the body. Any other move lifts straight up to
+    of the line between its ends and on the body, and the probe is where the map puts the body
+    (not ``search_below_mm`` under it). Any other move lifts straight up to
     ``clearance_mm`` above the highest mapped surface under the probe's footprint along the
     whole path, zeroes the force sensor in the air, travels as a guarded move (a touch stops
     it: it rises by ``clearance_mm`` and goes on), descends fast to ``approach_mm`` above the
@@ -162,7 +163,7 @@ class BodyMoves:
         start = probe_position(self.rig)
         goal = np.array([x_mm, y_mm], dtype=float)
         touching = float(np.linalg.norm(robot.contact_force_n())) > m.press.contact_threshold_n
-        if touching and float(np.hypot(*(goal - start[:2]))) <= m.max_slide_mm:
+        if touching and float(np.hypot(*(goal - start[:2]))) <= m.max_slide_mm and self._where_mapped(start):
             rise = slide_rise_mm(self.surface, start[:2], goal, m.band_mm)
             if rise is not None:
                 with self.log.measure(self.state, "slide"):
@@ -173,6 +174,19 @@ class BodyMoves:
             raise ContactLost("no body surface to clear (Contact maps it with the camera): refusing to move in the air")
         with self.log.measure(self.state, "lift") as stats:
             self._lift_travel_press(start, goal, stats)
+
+    def _where_mapped(self, here: np.ndarray) -> bool:
+        """The probe in contact is not ``search_below_mm`` under the mapped surface at its position.
+
+        Where it is, the map is wrong (a steep flank or the body's edge, which its 5 mm cells
+        smooth over: the hard profile's seed 6202 had a probe 50 mm under the map on a flank, its
+        tip against the side), and a slide that follows the map's rise back towards the crown
+        pushes sideways into the body (36.7 N there): such a move lifts and comes down instead.
+        """
+        if self.surface is None:
+            return True
+        mapped = float(self.surface.heights_at_mm(here[:2])[0])
+        return not np.isfinite(mapped) or float(here[2]) >= mapped - self.motion.search_below_mm
 
     def clear_body(self) -> None:
         """Lift straight up to ``clearance_mm`` above the mapped body's crown: any straight move from there clears it."""

@@ -152,6 +152,26 @@ def test_a_body_lower_than_mapped_is_reported_not_searched_for_forever() -> None
     assert max(recorder.force_n) < 30.0
 
 
+def test_a_probe_far_under_the_map_lifts_instead_of_sliding_into_the_flank() -> None:
+    """The map 30 mm too high on the flank where the probe stands (a body that moved, hard seed 6202:
+    the probe 50 mm under the map, its tip against the side), 10 mm at the goal 20 mm towards the
+    crown, smoothly (within the slide's band). A slide would follow the map's rise (5 mm down where
+    the body rises 15: 36.7 N on seed 6202); the move lifts, travels and touches down instead."""
+    x, y = np.meshgrid(np.arange(-100.0, 100.0, 2.0), np.arange(-128.0, 128.0, 2.0), indexing="ij")
+    z = np.asarray(EllipticCylinder(a_mm=130.0, b_mm=170.0).surface_z_mm(x, y)) + 30.0 * np.clip((y - 60.0) / 30.0, 0.0, 1.0)
+    wrong_on_the_flank = BodySurface.from_points(np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1), "test")
+    rig, arm, recorder = cylinder_rig()
+    touch_down(rig, PressParams())
+    moves = moves_on(rig, wrong_on_the_flank)
+    start = rig.robot.tcp_pose()[:3, 3]
+    assert start[2] < float(wrong_on_the_flank.heights_at_mm(start[:2])[0]) - MotionParams().search_below_mm
+    moves.to(0.0, 70.0)
+    stats = moves.log.section.states["-"]
+    assert stats.slides == 0 and stats.lifts == 1
+    assert max(recorder.force_n) < 30.0 and arm.contact_force_n() == pytest.approx(20.0, abs=1.0)
+    assert rig.robot.tcp_pose()[1, 3] == pytest.approx(70.0, abs=0.5)
+
+
 def test_no_map_no_move_in_the_air() -> None:
     rig, _, _ = cylinder_rig()
     touch_down(rig, PressParams())
