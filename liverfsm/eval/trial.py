@@ -305,7 +305,8 @@ def _target_scores(method: str, run_dir: Path, summary: Summary, ok: bool, n: in
     scores = []
     for t in targets:
         poses = json.loads((run_dir / "images" / f"target_{t.index:03d}" / "poses.json").read_text())
-        k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"]))
+        # a target Image could not reach (no skin under the map: `unreached`) has no image: missed
+        k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"])) if poses else len(t.true_plane_distance_mm)
         scored = k < len(t.true_plane_distance_mm) and k < len(t.true_in_view)
         scores.append(
             TargetScore(
