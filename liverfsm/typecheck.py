@@ -1,8 +1,9 @@
 """``liverfsm typecheck FILE...``: mypy over a user's plugin modules together with liverfsm.
 
 A plugin's params, its ``ctx.require(Rig)`` and the driver calls are typed; this checks a
-state module (or a watchdog) against them with the pydantic plugin and liverfsm's own
-``[tool.mypy]`` settings, and reports the errors in the user's files only.
+state module (or a watchdog) against them and reports the errors in the user's files only:
+in a source checkout with the pydantic plugin and liverfsm's own ``[tool.mypy]`` settings, in
+an ordinary install (no pyproject beside the package) with mypy's defaults or the user's config.
 
 In a source checkout (the editable install ``install.sh`` makes) the folders install under
 other package names (pyproject's ``package-dir``: states/ is ``liverfsm.states``, drivers/ is
@@ -88,12 +89,13 @@ def user_errors(targets: list[tuple[Path, str]]) -> list[str]:
     in_checkout = (SOURCE_ROOT / "pyproject.toml").is_file() and (SOURCE_ROOT / "states").is_dir()
     if in_checkout:
         lines = mypy_errors(SOURCE_ROOT, targets)
-    else:  # an ordinary install: mypy finds liverfsm in site-packages by itself
+    else:  # an ordinary install: mypy finds liverfsm in site-packages by itself, with the user's own mypy settings
         from mypy import api
 
         out, err, _ = api.run([*(str(p) for p, _ in targets)])
         lines = [*out.splitlines(), *err.splitlines()]
-    return [line for line in lines if _reported_file(line) in {p for p, _ in targets}]
+    files = {p for p, _ in targets}
+    return [line for line in lines if _reported_file(line) in files]
 
 
 def _reported_file(line: str) -> Path | None:
@@ -102,7 +104,9 @@ def _reported_file(line: str) -> Path | None:
     if not name.endswith(".py"):
         return None
     path = Path(name)
-    return (path if path.is_absolute() else SOURCE_ROOT / path if (SOURCE_ROOT / path).exists() else Path.cwd() / path).resolve()
+    if not path.is_absolute():
+        path = SOURCE_ROOT / path if (SOURCE_ROOT / path).exists() else Path.cwd() / path
+    return path.resolve()
 
 
 def cmd_typecheck(args: argparse.Namespace) -> int:

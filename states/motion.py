@@ -178,10 +178,11 @@ class BodyMoves:
     def _where_mapped(self, here: np.ndarray) -> bool:
         """The probe in contact is not ``search_below_mm`` under the mapped surface at its position.
 
-        Where it is, the map is wrong (a steep flank or the body's edge, which its 5 mm cells
-        smooth over: the hard profile's seed 6202 had a probe 50 mm under the map on a flank, its
-        tip against the side), and a slide that follows the map's rise back towards the crown
-        pushes sideways into the body (36.7 N there): such a move lifts and comes down instead.
+        Where it is, the map is wrong: the body moved since it was mapped (on the hard profile's wet
+        table seed 6202's phantom slipped 24 mm under the presses on a steep flank, and the probe,
+        following the flank down, stood 50 mm under the map with its tip against the side). A slide
+        that follows the map's rise back towards the crown then pushes sideways into the body
+        (36.7 N there): such a move lifts and comes down instead.
         """
         if self.surface is None:
             return True

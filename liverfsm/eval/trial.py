@@ -306,13 +306,16 @@ def _target_scores(method: str, run_dir: Path, summary: Summary, ok: bool, n: in
     for t in targets:
         poses = json.loads((run_dir / "images" / f"target_{t.index:03d}" / "poses.json").read_text())
         # a target Image could not reach (no skin under the map: `unreached`) has no image: missed
-        k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"])) if poses else len(t.true_plane_distance_mm)
-        scored = k < len(t.true_plane_distance_mm) and k < len(t.true_in_view)
+        k = min(range(len(poses)), key=lambda i: abs(poses[i]["offset_mm"])) if poses else None
+        distance_mm: float | None = None
+        inside = False
+        if k is not None and k < len(t.true_plane_distance_mm) and k < len(t.true_in_view):
+            distance_mm, inside = t.true_plane_distance_mm[k], t.true_in_view[k]
         scores.append(
             TargetScore(
                 index=t.index,
-                plane_distance_mm=t.true_plane_distance_mm[k] if scored else None,
-                inside=t.true_in_view[k] if scored else False,
+                plane_distance_mm=distance_mm,
+                inside=inside,
                 plane_error_mm=t.plane_error_mm,
                 registration_error_mm=t.registration_error_mm,
                 registration_error_probe_mm=t.registration_error_probe_mm,

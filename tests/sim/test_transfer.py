@@ -3,7 +3,7 @@ within its surface band, and notice a body that is not where the map says."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import pytest
@@ -56,10 +56,10 @@ def cylinder_rig(start=(0.0, 90.0, 135.0), params: ArmParams = QUIET, seed: int 
     return rig, arm, recorder
 
 
-def sampled_map(offset_mm: float = 0.0) -> BodySurface:
-    """The cylinder's top sampled every 2 mm, shifted up by ``offset_mm`` (a wrong map when not 0)."""
+def sampled_map(offset_mm: float | Callable[[np.ndarray], np.ndarray] = 0.0) -> BodySurface:
+    """The cylinder's top sampled every 2 mm, shifted up by ``offset_mm`` (a wrong map when not 0), or by ``offset_mm(y)``."""
     x, y = np.meshgrid(np.arange(-100.0, 100.0, 2.0), np.arange(-128.0, 128.0, 2.0), indexing="ij")
-    z = np.asarray(EllipticCylinder(a_mm=130.0, b_mm=170.0).surface_z_mm(x, y)) + offset_mm
+    z = np.asarray(EllipticCylinder(a_mm=130.0, b_mm=170.0).surface_z_mm(x, y)) + (offset_mm(y) if callable(offset_mm) else offset_mm)
     return BodySurface.from_points(np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1), "test")
 
 
@@ -157,9 +157,7 @@ def test_a_probe_far_under_the_map_lifts_instead_of_sliding_into_the_flank() -> 
     the probe 50 mm under the map, its tip against the side), 10 mm at the goal 20 mm towards the
     crown, smoothly (within the slide's band). A slide would follow the map's rise (5 mm down where
     the body rises 15: 36.7 N on seed 6202); the move lifts, travels and touches down instead."""
-    x, y = np.meshgrid(np.arange(-100.0, 100.0, 2.0), np.arange(-128.0, 128.0, 2.0), indexing="ij")
-    z = np.asarray(EllipticCylinder(a_mm=130.0, b_mm=170.0).surface_z_mm(x, y)) + 30.0 * np.clip((y - 60.0) / 30.0, 0.0, 1.0)
-    wrong_on_the_flank = BodySurface.from_points(np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1), "test")
+    wrong_on_the_flank = sampled_map(lambda y: 30.0 * np.clip((y - 60.0) / 30.0, 0.0, 1.0))
     rig, arm, recorder = cylinder_rig()
     touch_down(rig, PressParams())
     moves = moves_on(rig, wrong_on_the_flank)
