@@ -92,14 +92,14 @@ def main() -> None:
     T = pose_on_body(ph, c[0] + 4.0, c[1] + 8.0)
     img, lab = bench.render(T, 20.0, with_labels=True)
     ct = ct_on_plane(ph, bench.pixel_points_phantom_mm(T, 0.0))
-    panel = row([caption(upscale(img), "B-mode, bench, 20 N"), caption(upscale(ct), "CT, same plane"),
+    panel = row([caption(upscale(img), "B-mode, bench (Vscan Air CL), 20 N"), caption(upscale(ct), "CT, same plane"),
                  caption(upscale(colour_labels(lab)), "labels (deformed)")])
     write(args.out / "sim_us_confluence.png", panel)
 
     # 2. what else the probe sees, and the profiles
     views = [
         ("confluence, ideal", UltrasoundSim(ph, ultrasound_params_for("ideal"), args.seed), (c[0] + 4.0, c[1] + 8.0), 20.0),
-        ("confluence, bench_cl (Vscan Air CL)", UltrasoundSim(ph, ultrasound_params_for("bench_cl"), args.seed), (c[0] + 4.0, c[1] + 8.0), 20.0),
+        ("confluence, bench_linear (linear probe)", UltrasoundSim(ph, ultrasound_params_for("bench_linear"), args.seed), (c[0] + 4.0, c[1] + 8.0), 20.0),
         ("confluence, hard", UltrasoundSim(ph, ultrasound_params_for("hard"), args.seed), (c[0] + 4.0, c[1] + 8.0), 20.0),
         ("portal veins", bench, (c[0] + 48.0, c[1] + 20.0), 20.0),
         ("rib shadows", bench, (-75.0, -55.0), 20.0),

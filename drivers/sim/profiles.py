@@ -6,8 +6,10 @@ ultrasound and camera appearance. ``bench`` is the headline and is meant to be a
 the paper's bench: a UR5e's built-in F/T sensor (bias of a few newtons, ~0.4 N noise per
 sample, slow drift), 0.1 mm repeatability, a hand-measured tool offset that is off by a
 couple of millimetres and half a degree, and a phantom placed by hand within +-5 cm and +-5 deg.
-``bench_cl`` is ``bench`` imaged through the paper's convex probe (GE Vscan Air CL: a fan,
-an elevational slab and the artefacts of real liver scans; drivers/sim/ultrasound.py).
+``bench`` images through the paper's convex probe (GE Vscan Air CL: a fan, an elevational
+slab and the artefacts of real liver scans; drivers/sim/ultrasound.py); ``bench_cl`` is the
+same row under the name it had before ``bench`` moved to the fan, and ``bench_linear`` is
+``bench``'s world through the linear thin plane it used before.
 ``world`` adds the phantom's and the CT's physical error sources (tissue drag, slips, the
 CT-day deformation, a person's annotation): all off at ``ideal``; their sources are listed
 in docs/evaluation-notes.md.
@@ -71,7 +73,8 @@ angle are not published: 50 mm and 60 degrees are typical of abdominal convex ar
 should be measured on the bench from a frame's fan edges. Elevation slice 3 mm at a 65 mm
 lens focus, widening 0.1 mm per mm (Skolnick 1991: 3-8 mm over depth for abdominal probes).
 """
-_TOLERATED_BY_SHIPPED_UNETS = ("reverberation", "reverberation_depth_mm", "edge_shadow_db_per_mm")
+_LINEAR_BENCH_ARTEFACTS = (  # the artefacts the linear bench keeps (the U-Nets of before tolerated these)
+    "reverberation", "reverberation_depth_mm", "edge_shadow_db_per_mm")
 
 
 def _ideal() -> SimProfile:
@@ -101,13 +104,13 @@ def _ideal() -> SimProfile:
 def _bench(name: ProfileName, probe: dict[str, object]) -> SimProfile:
     """The paper's bench; ``probe``: the ultrasound probe's geometry and artefacts.
 
-    ``bench`` keeps the linear thin plane and only the artefacts the shipped U-Nets were
-    measured to tolerate (reverberation, edge shadows) until the branching-point model clears
-    0.85 Dice on the fan (retrained on it: 0.824; docs/evaluation-notes.md, "The probe's
-    image"); ``bench_linear`` is that linear bench under a name that keeps it when ``bench``
-    moves to the fan (training data, the cross-simulator frames' planes); ``bench_cl`` images through the paper's
-    convex probe with every artefact of :data:`VSCAN_AIR_CL` (the fan, the elevation slab,
-    side-lobe clutter, coupling loss, out-of-plane speckle decorrelation).
+    ``bench`` (and its older name ``bench_cl``) images through the paper's convex probe with
+    every artefact of :data:`VSCAN_AIR_CL` (the fan, the elevation slab, side-lobe clutter,
+    coupling loss, out-of-plane speckle decorrelation), since the shipped U-Nets clear issue
+    14's 0.90 / 0.85 held-out Dice on it (0.923 / 0.855: liverfsm/vision/weights/README.md).
+    ``bench_linear`` is the linear thin plane with only the artefacts the U-Nets of before
+    tolerated (reverberation, edge shadows): ``bench`` until 2026-12-15, kept for training
+    data, the cross-simulator frames' planes and comparisons.
     """
     return SimProfile(
         name=name,
@@ -182,9 +185,9 @@ def _hard() -> SimProfile:
 
 PROFILES: dict[str, Callable[[], SimProfile]] = {
     "ideal": _ideal,
-    "bench": lambda: _bench("bench", {k: VSCAN_AIR_CL[k] for k in _TOLERATED_BY_SHIPPED_UNETS}),
-    "bench_cl": lambda: _bench("bench_cl", VSCAN_AIR_CL),  # bench's world, the paper's convex probe
-    "bench_linear": lambda: _bench("bench_linear", {k: VSCAN_AIR_CL[k] for k in _TOLERATED_BY_SHIPPED_UNETS}),  # bench's linear thin plane
+    "bench": lambda: _bench("bench", VSCAN_AIR_CL),  # the paper's bench through its convex probe
+    "bench_cl": lambda: _bench("bench_cl", VSCAN_AIR_CL),  # bench's older name for the same row
+    "bench_linear": lambda: _bench("bench_linear", {k: VSCAN_AIR_CL[k] for k in _LINEAR_BENCH_ARTEFACTS}),  # bench's linear thin plane
     "hard": _hard,
 }
 """The one profile table: name -> a builder of that profile (fresh objects each call)."""

@@ -28,8 +28,8 @@ def phantom():
 
 @pytest.fixture(scope="module")
 def bench(phantom):
-    """bench's world through the paper's probe (``bench_cl``)."""
-    return UltrasoundSim(phantom, ultrasound_params_for("bench_cl"), seed=1)
+    """``bench``: the paper's probe."""
+    return UltrasoundSim(phantom, ultrasound_params_for("bench"), seed=1)
 
 
 def pose_on_body(phantom, x: float, y: float, press_mm: float = 10.0) -> np.ndarray:
@@ -73,7 +73,7 @@ def test_fan_frame_is_black_outside_the_fan_and_repeatable(phantom, bench) -> No
     inside = bench.fan.mask(bench.shape, bench.spacing_mm)
     assert not a[~inside].any()
     assert np.mean(a[inside & (la == Tissue.LIVER)] > 0) > 0.99
-    assert bench.params.fan == bench.fan and ultrasound_params_for("bench").fan is None
+    assert bench.params.fan == bench.fan and ultrasound_params_for("bench_linear").fan is None
 
 
 def test_partial_volume_contrast_of_a_vessel_against_slab_thickness(phantom) -> None:

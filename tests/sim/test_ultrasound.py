@@ -25,14 +25,15 @@ def phantom():
 
 
 @pytest.fixture(scope="module")
-def bench(phantom):
-    return UltrasoundSim(phantom, ultrasound_params_for("bench"), seed=1)
+def linear(phantom):
+    """bench's world through the linear thin plane (``bench_linear``, the bench until 2026-12-15)."""
+    return UltrasoundSim(phantom, ultrasound_params_for("bench_linear"), seed=1)
 
 
 @pytest.fixture(scope="module")
 def fan(phantom):
-    """bench's world through the paper's convex probe: radial beam lines, scan-converted."""
-    return UltrasoundSim(phantom, ultrasound_params_for("bench_cl"), seed=1)
+    """``bench``: the paper's convex probe, radial beam lines, scan-converted."""
+    return UltrasoundSim(phantom, ultrasound_params_for("bench"), seed=1)
 
 
 def pose_on_body(phantom, x: float, y: float, press_mm: float = 10.0) -> np.ndarray:
@@ -40,10 +41,10 @@ def pose_on_body(phantom, x: float, y: float, press_mm: float = 10.0) -> np.ndar
     return probe_down_pose(np.array([x, y, top - press_mm]))
 
 
-def test_default_geometry(bench) -> None:
-    assert bench.shape == (300, 160)
-    assert bench.spacing_mm == (0.5, 0.5)
-    img, lab = bench.render(pose_on_body(bench.phantom, 0.0, 0.0), 20.0)
+def test_default_geometry(linear) -> None:
+    assert linear.shape == (300, 160)
+    assert linear.spacing_mm == (0.5, 0.5)
+    img, lab = linear.render(pose_on_body(linear.phantom, 0.0, 0.0), 20.0)
     assert img.shape == (300, 160) and img.dtype == np.uint8 and lab is None
 
 
@@ -67,9 +68,9 @@ def test_speckle_snr_in_homogeneous_liver_is_rayleigh(phantom, profile) -> None:
     assert abs(np.mean(snrs) - 1.91) < 0.191
 
 
-def test_vessel_lumen_is_over_20_db_darker_than_liver(phantom, bench) -> None:
+def test_vessel_lumen_is_over_20_db_darker_than_liver(phantom, linear) -> None:
     c = phantom.confluence_mm
-    st = bench.render_stages(pose_on_body(phantom, c[0] + 5.0, c[1]), 20.0)
+    st = linear.render_stages(pose_on_body(phantom, c[0] + 5.0, c[1]), 20.0)
     lumen = ndi.binary_erosion(np.isin(st.labels, LUMENS), iterations=3)
     ring = ndi.binary_dilation(lumen, iterations=12) & ~ndi.binary_dilation(lumen, iterations=6)
     ring &= st.labels == Tissue.LIVER
@@ -89,7 +90,7 @@ def _line_angles(sim: UltrasoundSim) -> np.ndarray:
     return np.broadcast_to(np.arctan2(-y, z + sim.fan.radius_mm) / step, (rows, cols))
 
 
-@pytest.mark.parametrize("probe", ["bench", "fan"])
+@pytest.mark.parametrize("probe", ["linear", "fan"])
 def test_bone_casts_a_shadow_over_20_db(phantom, request, probe) -> None:
     sim = request.getfixturevalue(probe)
     line = np.rint(_line_angles(sim)).astype(int)
@@ -144,12 +145,12 @@ def test_posterior_enhancement_below_the_ivc(phantom) -> None:
     assert 20 * np.log10(env_below.mean() / env_side.mean()) > 2.0
 
 
-def test_identical_pose_and_seed_give_identical_frames(phantom, bench) -> None:
+def test_identical_pose_and_seed_give_identical_frames(phantom, linear) -> None:
     T = pose_on_body(phantom, -10.0, -15.0)
-    a, la = bench.render(T, 20.0, with_labels=True)
-    b, lb = bench.render(T, 20.0, with_labels=True)
+    a, la = linear.render(T, 20.0, with_labels=True)
+    b, lb = linear.render(T, 20.0, with_labels=True)
     assert np.array_equal(a, b) and np.array_equal(la, lb)
-    other = UltrasoundSim(phantom, ultrasound_params_for("bench"), seed=2)
+    other = UltrasoundSim(phantom, ultrasound_params_for("bench_linear"), seed=2)
     c, lc = other.render(T, 20.0, with_labels=True)
     assert np.array_equal(la, lc)  # same tissue ...
     assert np.mean(a != c) > 0.5  # ... different speckle and noise
@@ -168,23 +169,23 @@ def test_speckle_is_fixed_to_the_tissue(phantom) -> None:
     assert same > 0.8 and unshifted < 0.5
 
 
-def test_no_contact_gives_a_blank_frame_and_light_force_a_dim_one(phantom, bench) -> None:
+def test_no_contact_gives_a_blank_frame_and_light_force_a_dim_one(phantom, linear) -> None:
     T = pose_on_body(phantom, 0.0, 0.0)
-    img, lab = bench.render(T, 0.0, with_labels=True)
+    img, lab = linear.render(T, 0.0, with_labels=True)
     assert not img.any() and not lab.any()
     lifted = pose_on_body(phantom, 0.0, 0.0, press_mm=-20.0)  # 20 mm above the skin
-    assert not bench.render(lifted, 20.0)[0].any()
+    assert not linear.render(lifted, 20.0)[0].any()
     off_body = probe_down_pose(np.array([0.0, 300.0, 50.0]))
-    assert not bench.render(off_body, 20.0)[0].any()
-    weak = bench.render(T, 1.5)[0].astype(float)
-    full = bench.render(T, 20.0)[0].astype(float)
+    assert not linear.render(off_body, 20.0)[0].any()
+    weak = linear.render(T, 1.5)[0].astype(float)
+    full = linear.render(T, 20.0)[0].astype(float)
     assert weak.mean() < full.mean() - 40
 
 
-def test_label_frame_is_the_deformed_geometry(phantom, bench, fan) -> None:
+def test_label_frame_is_the_deformed_geometry(phantom, linear, fan) -> None:
     T = pose_on_body(phantom, phantom.confluence_mm[0], phantom.confluence_mm[1])
-    _, lab = bench.render(T, 20.0, with_labels=True)
-    pts = bench.pixel_points_phantom_mm(T, 20.0)
+    _, lab = linear.render(T, 20.0, with_labels=True)
+    pts = linear.pixel_points_phantom_mm(T, 20.0)
     assert pts.shape == (300, 160, 3)
     direct = phantom.tissue.lookup(pts)
     body = lab != Tissue.GEL
@@ -195,7 +196,7 @@ def test_label_frame_is_the_deformed_geometry(phantom, bench, fan) -> None:
     outside_ok = np.isin(fan_lab[~in_fan], [Tissue.AIR, Tissue.GEL])
     in_fan &= fan_lab != Tissue.GEL
     assert np.mean(fan_lab[in_fan] == direct[in_fan]) > 0.97 and outside_ok.all()
-    rigid = phantom.tissue.lookup(bench.pixel_points_phantom_mm(T, 0.0))
+    rigid = phantom.tissue.lookup(linear.pixel_points_phantom_mm(T, 0.0))
     assert np.mean(rigid != direct) > 0.01  # compression moves what the probe sees
     assert {Tissue.IVC, Tissue.MHV} <= set(np.unique(lab).tolist())
 
