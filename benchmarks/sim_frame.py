@@ -1,8 +1,11 @@
 """Median (and p90) time per simulated B-mode frame at the default size, one thread.
 
-Run: ``python benchmarks/sim_frame.py [--frames 200] [--profile bench]``. Poses are drawn at
-random on the body's top (x, y within the central region, random yaw within 10 degrees,
-10 mm into the surface, 5-25 N). Also prints the camera's time per RGB-D frame.
+Run: ``python benchmarks/sim_frame.py [--frames 200] [--profile bench] [--baseline bench_linear]``.
+Poses are drawn at random on the body's top (x, y within the central region, random yaw within
+10 degrees, 10 mm into the surface, 5-25 N). ``--baseline`` renders the same poses through a
+second profile in the same process, interleaved frame by frame so that the machine's load
+weighs on both alike, and prints the ratio of the medians. Also prints the camera's time per
+RGB-D frame.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--profile", default="bench", choices=PROFILE_NAMES)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--baseline", default=None, choices=PROFILE_NAMES, help="a second profile timed on the same poses, interleaved")
     args = ap.parse_args()
 
     t0 = time.perf_counter()
@@ -43,14 +47,21 @@ def main() -> None:
         x, y = rng.uniform(-80, 60), rng.uniform(-70, 70)
         top = float(phantom.surface_z_mm(np.array(x), np.array(y)))
         poses.append((probe_down_pose(np.array([x, y, top - 10.0]), rng.uniform(-0.17, 0.17)), rng.uniform(5, 25)))
+    base = None if args.baseline is None else UltrasoundSim(phantom, sim_profile(args.baseline).ultrasound, seed=args.seed)
     for T, f in poses[:5]:
         sim.render(T, f)
-    times, cpu = [], []
+        if base is not None:
+            base.render(T, f)
+    times, cpu, base_times = [], [], []
     for T, f in poses:
         t, c = time.perf_counter(), time.process_time()
         sim.render(T, f)
         times.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
+        if base is not None:
+            t = time.perf_counter()
+            base.render(T, f)
+            base_times.append(time.perf_counter() - t)
     ms = np.asarray(times) * 1e3
     rows, cols = sim.shape
     print(f"phantom build (seed {args.seed}, {phantom.spec.ct_spacing_mm} mm): {t_phantom:.2f} s")
@@ -58,6 +69,9 @@ def main() -> None:
         f"ultrasound {rows}x{cols} ({args.profile}): median {np.median(ms):.2f} ms, "
         f"p90 {np.percentile(ms, 90):.2f} ms over {len(ms)} frames (CPU time median {np.median(cpu) * 1e3:.2f} ms)"
     )
+    if base_times:
+        bms = np.asarray(base_times) * 1e3
+        print(f"baseline {args.baseline}: median {np.median(bms):.2f} ms; ratio {args.profile} / {args.baseline} {np.median(ms) / np.median(bms):.2f}")
     print(f"load average while measuring: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
     cam = CameraRenderer(phantom, profile.camera, seed=args.seed)
