@@ -12,9 +12,11 @@ paper's CT axial slice at the target's index, at 1 mm/px.
 each frame is compared with the CT plane at its own x plus a candidate offset, and the offset
 that fits all frames best is the registration's local error along x
 (:func:`liverfsm.vision.sweep_match.sweep_offset`); ``mode: single`` is the paper's. The
-sweep's offset is kept only when it clearly beats offset 0 away from the search's edge, and
-only where the annotation covers every CT plane compared (the IVC's annotated stretch);
-otherwise the registration's g_hat_x stands. Targets within ``share_mm`` of an earlier
+sweep's offset is kept only when it clearly beats offset 0, is a peak (the score falls on both
+sides of it, not the knee of a ramp) and lies away from the search's edge, and only where the
+annotation covers every CT plane compared (the IVC's annotated stretch); otherwise the
+registration's g_hat_x stands. Each estimate reports the evidence: the gain over offset 0 and
+the peak's smaller drop to either side (:func:`offset_evidence`). Targets within ``share_mm`` of an earlier
 sweep's centre reuse its offset. The sweeps are visited up the line in the order of
 :func:`liverfsm.states.path_order.sweep_order` (the estimates keep the targets' order).
 """
@@ -51,6 +53,13 @@ class SliceMatchParams(StateParams):
         description="sweep mode: and this much per mm of the offset (an offset of d mm must score 0.005 d above offset 0: "
         "measured, a real d-mm error gains 0.005-0.012 per mm, the drift of a flat curve towards the search's far end 0.001-0.003)",
     )
+    min_peak_drop: float = Field(
+        0.25, ge=0, le=1,
+        description="sweep mode: and the score must fall by this fraction of that gain within peak_side_mm on both sides of the best "
+        "offset (a peak, not the knee of a ramp: measured, the offsets kept wrongly on bench and hard were knees whose far side "
+        "stays within 0.002-0.006 of the best; docs/evaluation-notes.md, 'Slice matching against a known error')",
+    )
+    peak_side_mm: float = Field(2.0, gt=0, le=10, description="sweep mode: how far either side of the best offset the peak's drop is read")
     share_mm: float = Field(
         1.0, ge=0, le=40,
         description="sweep mode: a target whose g_hat_x lies this close to an earlier sweep's centre reuses its offset (10 was tried: "
@@ -73,23 +82,53 @@ class TargetEstimate(BaseModel):
     sweep_x_mm: list[float]
     scores: list[float] = Field(description="single mode: per frame; sweep mode: per offset")
     offsets_mm: list[float] = Field(default_factory=list, description="sweep mode: the candidate offsets scored")
+    gain: float | None = Field(None, description="sweep mode: the best offset's score above offset 0")
+    side_drop: float | None = Field(None, description="sweep mode: the score's smaller fall within peak_side_mm either side of the best (None: the side is past the search)")
+    accepted: bool = Field(False, description="sweep mode: the sweep's offset moved r_x off g_hat_x")
 
 
-def accept_offset(match: SweepMatch, min_gain: float, min_gain_per_mm: float) -> bool:
-    """Trust the sweep's offset only if it clearly beats no offset and is not at the search's edge.
+class OffsetEvidence(BaseModel):
+    """What a sweep's score curve says for its best offset (score units)."""
+
+    gain: float = Field(description="the best offset's score above offset 0")
+    side_drop: float | None = Field(description="the smaller fall of the score peak_side_mm either side of the best (None: past the search's edge)")
+
+
+def offset_evidence(match: SweepMatch, peak_side_mm: float) -> OffsetEvidence:
+    """The best offset's gain over offset 0 and how far the score falls on its weaker side."""
+    scores = np.asarray(match.scores)
+    offsets = np.asarray(match.offsets_mm)
+    zero = int(np.argmin(np.abs(offsets)))
+    best = int(np.argmax(scores))
+    step = float(offsets[1] - offsets[0]) if len(offsets) > 1 else 1.0
+    side = max(1, int(round(peak_side_mm / step)))
+    inside = best - side >= 0 and best + side < len(scores)
+    drop = float(min(scores[best] - scores[best - side], scores[best] - scores[best + side])) if inside else None
+    return OffsetEvidence(gain=float(scores[best] - scores[zero]), side_drop=drop)
+
+
+def accept_offset(match: SweepMatch, min_gain: float, min_gain_per_mm: float, min_peak_drop: float = 0.0, peak_side_mm: float = 2.0) -> bool:
+    """Trust the sweep's offset only if it clearly beats no offset, is a peak and is not at the search's edge.
 
     Far from the hepatic veins the CT planes barely change along x: the score curve is flat
     and its maximum is noise, often at the edge, or a slow drift towards one end. Keeping the
     registration's estimate there is better than moving to a random offset. The evidence asked
     for grows with the offset: a good registration is rarely far off, and a real error of d mm
-    raises the score roughly in proportion to d.
+    raises the score roughly in proportion to d. Where vessels run along x on one side of the
+    sweep, the curve is a ramp that rises steeply to offset 0 and then stays level: its
+    maximum lies anywhere on the level side. ``min_peak_drop`` asks the score to fall on both
+    sides of the best offset by that fraction of its gain within ``peak_side_mm``.
     """
     scores = np.asarray(match.scores)
-    zero = int(np.argmin(np.abs(np.asarray(match.offsets_mm))))
     best = int(np.argmax(scores))
     at_edge = best in (0, len(scores) - 1)
     needed = max(min_gain, min_gain_per_mm * abs(match.best_offset_mm))
-    return not at_edge and float(scores[best] - scores[zero]) >= needed
+    evidence = offset_evidence(match, peak_side_mm)
+    if at_edge or evidence.gain < needed:
+        return False
+    if min_peak_drop <= 0:
+        return True
+    return evidence.side_drop is not None and evidence.side_drop >= min_peak_drop * evidence.gain
 
 
 class SliceMatch(State[SliceMatchParams]):
@@ -123,13 +162,17 @@ class SliceMatch(State[SliceMatchParams]):
             if key not in sweeps:
                 sweeps[key] = self._shoot(ctx, moves, segmenter, xs, p_branch[1])
             frames, masks = sweeps[key]
+            evidence: OffsetEvidence | None = None
+            accepted = False
             if p.mode == "sweep" and len(xs) > 1:
                 if key not in matches:
                     matches[key] = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
                 match = matches[key]
                 scores, offsets = match.scores, match.offsets_mm
                 covered = self._annotated(p, ivc_s, T, np.asarray(xs), p_branch)
-                r_x = g_hat[0] - (match.best_offset_mm if covered and accept_offset(match, p.min_gain, p.min_gain_per_mm) else 0.0)
+                accepted = covered and accept_offset(match, p.min_gain, p.min_gain_per_mm, p.min_peak_drop, p.peak_side_mm)
+                evidence = offset_evidence(match, p.peak_side_mm)
+                r_x = g_hat[0] - (match.best_offset_mm if accepted else 0.0)
             else:
                 scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
                 r_x, offsets = xs[int(np.argmax(scores))], []
@@ -138,10 +181,12 @@ class SliceMatch(State[SliceMatchParams]):
             estimates.append(
                 TargetEstimate(
                     index=i, ct_mm=g.tolist(), g_hat_mm=g_hat.tolist(), r_mm=r.tolist(),
-                    sweep_x_mm=[float(x) for x in xs], scores=scores, offsets_mm=offsets,
+                    sweep_x_mm=[float(x) for x in xs], scores=scores, offsets_mm=offsets, accepted=accepted,
+                    gain=None if evidence is None else evidence.gain, side_drop=None if evidence is None else evidence.side_drop,
                 )
             )
-            ctx.log(f"target {i}: g_hat_x {g_hat[0]:.1f} -> r_x {r[0]:.1f} mm (best score {max(scores):.3g})")
+            why = "" if evidence is None else f", gain {evidence.gain:.3f}, side drop " + ("past the edge" if evidence.side_drop is None else f"{evidence.side_drop:.3f}")
+            ctx.log(f"target {i}: g_hat_x {g_hat[0]:.1f} -> r_x {r[0]:.1f} mm (best score {max(scores):.3g}{why})")
         estimates.sort(key=lambda e: e.index)
         ctx.set("target_estimates", estimates)
         rec.estimates(np.array([e.r_mm for e in estimates]))
