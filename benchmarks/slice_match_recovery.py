@@ -1,0 +1,75 @@
+"""How well SliceMatch's sweep recovers a known error along x, from sweeps saved by slice_match_dump.
+
+Run ``python benchmarks/slice_match_recovery.py DIR [DIR ...]`` on the folders that
+``benchmarks/slice_match_dump.py`` wrote. Each saved sweep is scored as it was taken (its error
+is the registration's own) and again as if the registration had been off by a further d mm
+along x (the CT planes read d mm further along, which the saved planes hold for |d| <= 3),
+with the masks the U-Net made and with the twin's true masks (a perfect segmenter). Printed:
+the share of sweeps whose resulting estimate lies within 1.0 and 1.5 mm of the truth, for
+keeping g_hat (no slice matching), the sweep's best offset taken always, the gate without the peak test (min_peak_drop 0) and the
+shipped gate. A slice matcher worth its sweep lifts the d != 0 columns towards the d = 0 one
+without lowering d = 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+from typing import Callable
+
+import numpy as np
+
+from liverfsm.states.slice_match import SliceMatchParams, accept_offset
+from liverfsm.vision.sweep_match import SweepMatch, sweep_offset
+
+SEARCH_K = 7  # offsets searched in the shifted sweeps: the saved planes reach 10 beyond the sweep, 3 are used for d
+ERRORS_MM = (-3, -2, 0, 2, 3)
+
+
+def _sweeps(folders: list[str], masks: str) -> list[tuple[int, float, SweepMatch]]:
+    rows = []
+    shift = int(round(SliceMatchParams().max_shift_mm / 0.5)) if SliceMatchParams().max_shift_mm else 10**6
+    for folder in folders:
+        for path in sorted(glob.glob(os.path.join(folder, "*.npz"))):
+            with np.load(path) as saved:
+                n = sum(1 for k in saved.files if k.endswith("_xs"))
+                for i in range(n):
+                    xs, planes, true = saved[f"s{i}_xs"], saved[f"s{i}_planes"], float(saved[f"s{i}_true_offset"])
+                    if not np.isfinite(true):
+                        continue
+                    frames = saved[f"s{i}_{masks}"]
+                    K = (len(planes) - len(xs)) // 2
+                    for d in ERRORS_MM:
+                        sub = planes[K + d - SEARCH_K : K + d + SEARCH_K + len(xs)]
+                        rows.append((d, true - d, sweep_offset(frames, sub, float(xs[1] - xs[0]), max_shift_px=(shift, shift))))
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("folders", nargs="+")
+    args = ap.parse_args()
+    p = SliceMatchParams()
+    rules: dict[str, Callable[[SweepMatch], float]] = {
+        "keep g_hat": lambda m: 0.0,
+        "best offset, no gate": lambda m: m.best_offset_mm,
+        "gain gate only": lambda m: m.best_offset_mm if accept_offset(m, p.min_gain, p.min_gain_per_mm) else 0.0,
+        "shipped gate": lambda m: m.best_offset_mm if accept_offset(m, p.min_gain, p.min_gain_per_mm, p.min_peak_drop, p.peak_side_mm) else 0.0,
+    }
+    for masks in ("us", "truth"):
+        rows = _sweeps(args.folders, masks)
+        n = sum(1 for d, _, _ in rows if d == 0)
+        print(f"\n{'U-Net masks' if masks == 'us' else 'true masks'}: {n} sweeps; within 1.0 / 1.5 mm of the truth, per added error d")
+        print("| rule | " + " | ".join(f"d = {d:+d} mm" for d in ERRORS_MM) + " |")
+        print("|---|" + "---|" * len(ERRORS_MM))
+        for name, rule in rules.items():
+            cells = []
+            for d in ERRORS_MM:
+                err = np.array([abs(rule(m) - t) for dd, t, m in rows if dd == d])
+                cells.append(f"{np.mean(err <= 1.0):.2f} / {np.mean(err <= 1.5):.2f}")
+            print(f"| {name} | " + " | ".join(cells) + " |")
+
+
+if __name__ == "__main__":
+    main()
