@@ -15,8 +15,10 @@ REGISTRATIONS: dict[str, list[str]] = {
     "best": [],
     # the authors' registration (Mattes MI, 30 steps, centroid start); they had no quality gate
     "paper": ["states.Register.params.method=paper", "states.Register.params.min_quality=0"],
-    # the RGB-D body surface registered to the CT skin, no vessels
-    "surface": ["states.Register.plugin=surface_register"],
+    # the RGB-D body surface registered to the CT skin, no vessels; like the authors', without
+    # its quality gate: the evaluation scores where each registration would image (the mission
+    # as it ships keeps the gate, which stopped every `hard` trial at a fit 12-14 mm off)
+    "surface": ["states.Register.plugin=surface_register", "states.Register.params.min_quality=0"],
 }
 
 # SliceMatch that keeps the registration's estimate: one frame at g_hat, r = g_hat
