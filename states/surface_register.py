@@ -235,15 +235,3 @@ class SurfaceRegister(State[SurfaceRegisterParams]):
     def _cloud(frame, p: SurfaceRegisterParams) -> np.ndarray:  # noqa: ANN001 - an RgbdFrame
         """Base-frame points of the body pixels with valid depth."""
         return body_points_mm(frame, body_mask(frame.rgb, p.hsv_low, p.hsv_high))
-
-
-@dataclass(frozen=True)
-class _Fit:
-    """One ICP fit: the mapping, the start it came from (T_first: the centroids and the prior), how well it fits."""
-
-    T_ct_from_base: np.ndarray
-    T_ct_from_base_start: np.ndarray
-    rms_mm: float
-    quality: float
-    start_yaw_deg: float
-    camera_points: int
