@@ -26,7 +26,7 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from liverfsm.eval.aggregate import EvalResults, aggregate
 from liverfsm.eval.methods import DEFAULT_METHODS, METHODS
 from liverfsm.eval.missions import DEFAULT_MISSION, find_mission, localize, mission_ref, packaged_missions_dir, ref_path
-from liverfsm.eval.trial import EVAL_VERSION, TrialResult, TrialSpec, run_trial
+from liverfsm.eval.trial import EVAL_VERSION, TrialResult, TrialSpec, run_trial, shipped_weights
 
 RESULT_FILE = "result.json"
 MARKER_FILE = ".driver-marker"  # a Ray worker that reads the driver's token here shares its files
@@ -96,6 +96,7 @@ class EvalConfig(ExecutorOptions):
         """One spec per trial; target trials first (they are the longest)."""
         mission = mission_ref(find_mission(self.mission) if self.mission else default_mission())
         n_target = min(self.trials, self.target_trials) if "targets" in self.experiments else 0
+        weights = shipped_weights()
         specs = [
             TrialSpec(
                 seed=self.seed + t,
@@ -107,6 +108,7 @@ class EvalConfig(ExecutorOptions):
                 n_targets=self.targets,
                 methods=self.method_names(),
                 overrides=self.overrides,
+                weights=weights,
             )
             for t in range(self.trials if ({"segmentation", "registration", "robustness"} & set(self.experiments)) else n_target)
         ]

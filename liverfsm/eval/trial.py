@@ -39,7 +39,7 @@ from liverfsm.drivers.sim.scores import ScoredRegistration, ScoredTarget
 from liverfsm.mission import load_mission
 from liverfsm.record import Summary
 from liverfsm.states.transfer_log import TransferSection
-from liverfsm.vision.segment import package_weights_exist
+from liverfsm.vision.segment import package_weights_digest, package_weights_exist
 
 GRID_SHAPE = (10, 10)  # the paper's grid: 10 left-right x 10 inferior-superior
 ACQUIRE = "Acquire"  # the mission's acquisition state: its frames' truth masks are truth/Acquire.npz
@@ -79,6 +79,14 @@ class TrialSpec(BaseModel):
     n_targets: int = 100
     methods: list[str]
     overrides: list[str] = Field(default_factory=list, description="extra --set overrides for every run")
+    weights: dict[str, str | None] = Field(
+        default_factory=dict, description="model -> digest of the shipped U-Net weights (None: none shipped): new weights rerun the trial"
+    )
+
+
+def shipped_weights() -> dict[str, str | None]:
+    """The digests of the shipped U-Nets, for a trial's cache key."""
+    return {m: package_weights_digest(m) for m in ("full", "branch")}
 
 
 class StateTime(BaseModel):

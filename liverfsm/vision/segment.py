@@ -8,6 +8,7 @@ call them (HVSearch, Acquire, SliceMatch) never see the network's working size.
 
 from __future__ import annotations
 
+import hashlib
 import warnings
 from importlib import resources
 from pathlib import Path
@@ -296,6 +297,14 @@ def segmenter_identity(segmenter: Segmenter) -> SegmenterIdentity | None:
 def package_weights_exist(name: ModelName) -> bool:
     root = resources.files(WEIGHTS_PACKAGE) / "weights"
     return (root / f"{name}.pt").is_file() and (root / f"{name}.json").is_file()
+
+
+def package_weights_digest(name: ModelName) -> str | None:
+    """The first 16 hex digits of the SHA-256 of the shipped ``<name>.pt`` (None: none shipped)."""
+    if not package_weights_exist(name):
+        return None
+    data = (resources.files(WEIGHTS_PACKAGE) / "weights" / f"{name}.pt").read_bytes()
+    return hashlib.sha256(data).hexdigest()[:16]
 
 
 def make_segmenter(kind: Literal["unet", "classical"], model: ModelName, weights_dir: Path | None = None) -> Segmenter:

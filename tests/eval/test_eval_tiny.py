@@ -13,9 +13,9 @@ import pytest
 from liverfsm.drivers.sim.scores import ScoredTarget
 from liverfsm.eval.cli import register  # noqa: F401 - the entry point's module imports
 from liverfsm.eval.missions import ref_path
-from liverfsm.eval.runner import EvalConfig, load_results, run_evaluation
+from liverfsm.eval.runner import EvalConfig, cached, load_results, run_evaluation
 from liverfsm.eval.success import EPS_CURVE_MM, found_at
-from liverfsm.eval.trial import TrialSpec, _engine_run
+from liverfsm.eval.trial import TrialSpec, _engine_run, shipped_weights
 
 pytestmark = pytest.mark.slow
 
@@ -76,6 +76,16 @@ def test_cached_trials_are_reused(tiny: tuple[EvalConfig, Path]) -> None:
     assert (out / "trials" / f"seed_{SEED:04d}" / "result.json").stat().st_mtime == stamp
     assert again.targets["default"].mean == before.targets["default"].mean
     assert again.wall_s < 30
+
+
+def test_a_cached_trial_of_other_weights_is_not_reused(tiny: tuple[EvalConfig, Path]) -> None:
+    """The trial's cache key holds the shipped U-Nets' digests: a result made with other weights is stale."""
+    config, out = tiny
+    spec = next(s for s in config.specs() if s.seed == SEED)
+    assert spec.weights == shipped_weights() and all(v is None or len(v) == 16 for v in spec.weights.values())
+    assert cached(out, spec) is not None
+    other = spec.model_copy(update={"weights": {**spec.weights, "full": "0" * 16}})
+    assert cached(out, other) is None
 
 
 def test_eps_derivation_matches_a_real_sweep(tiny: tuple[EvalConfig, Path]) -> None:
