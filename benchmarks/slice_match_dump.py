@@ -10,7 +10,7 @@ importable, hence ``PYTHONPATH=benchmarks``)::
 Per trial it writes ``SM_DUMP_DIR/<p_branch x>_<y>.npz``: for each sweep ``s<i>_xs`` (waypoints,
 mm), ``s<i>_us`` (the full-vessel masks), ``s<i>_truth`` (the twin's true full-vessel masks of
 the same frames), ``s<i>_planes`` (the CT planes the sweep is compared with: offsets -K..K beyond
-the sweep) and ``s<i>_true_offset`` (mm: the registration's error along x at the sweep's
+the sweep), ``s<i>_spacing_mm`` (the frames' pixel spacing) and ``s<i>_true_offset`` (mm: the registration's error along x at the sweep's
 targets, g_hat_x minus where the calibrated probe images them). It reads the twin's truth,
 which no production state may; ``benchmarks/slice_match_recovery.py`` scores the saved sweeps.
 """
@@ -24,11 +24,10 @@ import numpy as np
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import Rig
-from liverfsm.geometry import apply, invert, probe_down_pose
+from liverfsm.geometry import apply
 from liverfsm.states.motion import BodyMoves, settled_frame
-from liverfsm.states.slice_match import SliceMatch
+from liverfsm.states.slice_match import SliceMatch, sweep_ct_planes
 from liverfsm.vision.segment import segment_frame
-from liverfsm.vision.slice import ct_plane_mask
 
 
 class SliceMatchDump(SliceMatch):
@@ -63,20 +62,14 @@ class SliceMatchDump(SliceMatch):
         g_hat = apply(T, targets)
         out: dict[str, np.ndarray] = {"T_base_from_ct": T, "p_branch": p_branch}
         for i, (xs, frames, masks, truth) in enumerate(self._sweeps):
-            step = xs[1] - xs[0]
-            K = int(round(self.params.max_offset_mm / step))
-            z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
-            plane_x = xs[0] + (np.arange(len(xs) + 2 * K) - K) * step
-            planes = np.stack([
-                ct_plane_mask(label, invert(T) @ probe_down_pose(np.array([x, p_branch[1], z])), frames[0].image.shape, frames[0].spacing_mm, fan=frames[0].fan)
-                for x in plane_x
-            ])
+            planes = sweep_ct_planes(self.params, label, T, np.asarray(xs), p_branch, frames)
             near = np.abs(g_hat[:, 0] - 0.5 * (xs[0] + xs[-1])) < 1.5
             seen = rig.truth.seen_by_probe(rig.truth.ct_to_base(targets[near])) if near.any() else np.empty((0, 3))
             out[f"s{i}_xs"] = np.asarray(xs)
             out[f"s{i}_us"] = np.stack(masks)
             out[f"s{i}_truth"] = np.stack(truth)
             out[f"s{i}_planes"] = planes
+            out[f"s{i}_spacing_mm"] = np.asarray(frames[0].spacing_mm)
             out[f"s{i}_true_offset"] = np.asarray(float(np.mean(g_hat[near, 0] - seen[:, 0])) if near.any() else np.nan)
         folder = os.environ.get("SM_DUMP_DIR", "logs/smdump")
         os.makedirs(folder, exist_ok=True)

@@ -20,8 +20,8 @@ from typing import Callable
 
 import numpy as np
 
-from liverfsm.states.slice_match import SliceMatchParams, accept_offset
-from liverfsm.vision.sweep_match import SweepMatch, sweep_offset
+from liverfsm.states.slice_match import SliceMatchParams, accept_offset, match_sweep
+from liverfsm.vision.sweep_match import SweepMatch
 
 SEARCH_K = 7  # offsets searched in the shifted sweeps: the saved planes reach 10 beyond the sweep, 3 are used for d
 ERRORS_MM = (-3, -2, 0, 2, 3)
@@ -29,7 +29,7 @@ ERRORS_MM = (-3, -2, 0, 2, 3)
 
 def _sweeps(folders: list[str], masks: str) -> list[tuple[int, float, SweepMatch]]:
     rows = []
-    shift = int(round(SliceMatchParams().max_shift_mm / 0.5)) if SliceMatchParams().max_shift_mm else 10**6
+    params = SliceMatchParams()
     for folder in folders:
         for path in sorted(glob.glob(os.path.join(folder, "*.npz"))):
             with np.load(path) as saved:
@@ -42,7 +42,8 @@ def _sweeps(folders: list[str], masks: str) -> list[tuple[int, float, SweepMatch
                     K = (len(planes) - len(xs)) // 2
                     for d in ERRORS_MM:
                         sub = planes[K + d - SEARCH_K : K + d + SEARCH_K + len(xs)]
-                        rows.append((d, true - d, sweep_offset(frames, sub, float(xs[1] - xs[0]), max_shift_px=(shift, shift))))
+                        rows_mm, cols_mm = (float(v) for v in saved[f"s{i}_spacing_mm"])
+                        rows.append((d, true - d, match_sweep(params, frames, sub, float(xs[1] - xs[0]), (rows_mm, cols_mm))))
     return rows
 
 

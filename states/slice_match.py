@@ -74,6 +74,13 @@ class SliceMatchParams(StateParams):
     motion: MotionParams = Field(default_factory=MotionParams)
 
 
+class OffsetEvidence(BaseModel):
+    """What a sweep's score curve says for its best offset (score units)."""
+
+    gain: float = Field(description="the best offset's score above offset 0")
+    side_drop: float | None = Field(description="the smaller fall of the score peak_side_mm either side of the best (None: past the search's edge)")
+
+
 class TargetEstimate(BaseModel):
     index: int
     ct_mm: list[float]
@@ -82,16 +89,8 @@ class TargetEstimate(BaseModel):
     sweep_x_mm: list[float]
     scores: list[float] = Field(description="single mode: per frame; sweep mode: per offset")
     offsets_mm: list[float] = Field(default_factory=list, description="sweep mode: the candidate offsets scored")
-    gain: float | None = Field(None, description="sweep mode: the best offset's score above offset 0")
-    side_drop: float | None = Field(None, description="sweep mode: the score's smaller fall within peak_side_mm either side of the best (None: the side is past the search)")
+    evidence: OffsetEvidence | None = Field(None, description="sweep mode: what the score curve says for its best offset")
     accepted: bool = Field(False, description="sweep mode: the sweep's offset moved r_x off g_hat_x")
-
-
-class OffsetEvidence(BaseModel):
-    """What a sweep's score curve says for its best offset (score units)."""
-
-    gain: float = Field(description="the best offset's score above offset 0")
-    side_drop: float | None = Field(description="the smaller fall of the score peak_side_mm either side of the best (None: past the search's edge)")
 
 
 def offset_evidence(match: SweepMatch, peak_side_mm: float) -> OffsetEvidence:
@@ -152,7 +151,7 @@ class SliceMatch(State[SliceMatchParams]):
         extent = label_extent_mm(label, IVC_LABEL)
         ivc_s = None if extent is None else (float(extent[0][2]), float(extent[1][2]))  # CT z = superior
         sweeps: dict[tuple[float, ...], tuple[list, list]] = {}  # targets at the same x share one sweep
-        matches: dict[tuple[float, ...], SweepMatch] = {}
+        judged: dict[tuple[float, ...], tuple[SweepMatch, OffsetEvidence, bool]] = {}  # per sweep: match, evidence, kept
         moves = BodyMoves(ctx, p.motion)
         targets = np.asarray(ctx.get("targets"), dtype=float).reshape(-1, 3)
         for i in sweep_order(apply(T, targets)[:, 0]):
@@ -165,13 +164,13 @@ class SliceMatch(State[SliceMatchParams]):
             evidence: OffsetEvidence | None = None
             accepted = False
             if p.mode == "sweep" and len(xs) > 1:
-                if key not in matches:
-                    matches[key] = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
-                match = matches[key]
+                if key not in judged:
+                    match = self._sweep(p, label, T, np.asarray(xs), p_branch, frames, masks)
+                    covered = self._annotated(p, ivc_s, T, np.asarray(xs), p_branch)
+                    kept = covered and accept_offset(match, p.min_gain, p.min_gain_per_mm, p.min_peak_drop, p.peak_side_mm)
+                    judged[key] = (match, offset_evidence(match, p.peak_side_mm), kept)
+                match, evidence, accepted = judged[key]
                 scores, offsets = match.scores, match.offsets_mm
-                covered = self._annotated(p, ivc_s, T, np.asarray(xs), p_branch)
-                accepted = covered and accept_offset(match, p.min_gain, p.min_gain_per_mm, p.min_peak_drop, p.peak_side_mm)
-                evidence = offset_evidence(match, p.peak_side_mm)
                 r_x = g_hat[0] - (match.best_offset_mm if accepted else 0.0)
             else:
                 scores = self._single(p, label, T, g, g_hat, p_branch, frames, masks)
@@ -181,8 +180,7 @@ class SliceMatch(State[SliceMatchParams]):
             estimates.append(
                 TargetEstimate(
                     index=i, ct_mm=g.tolist(), g_hat_mm=g_hat.tolist(), r_mm=r.tolist(),
-                    sweep_x_mm=[float(x) for x in xs], scores=scores, offsets_mm=offsets, accepted=accepted,
-                    gain=None if evidence is None else evidence.gain, side_drop=None if evidence is None else evidence.side_drop,
+                    sweep_x_mm=[float(x) for x in xs], scores=scores, offsets_mm=offsets, accepted=accepted, evidence=evidence,
                 )
             )
             why = "" if evidence is None else f", gain {evidence.gain:.3f}, side drop " + ("past the edge" if evidence.side_drop is None else f"{evidence.side_drop:.3f}")
@@ -261,14 +259,25 @@ class SliceMatch(State[SliceMatchParams]):
     @staticmethod
     def _sweep(p: SliceMatchParams, label, T, xs: np.ndarray, p_branch, frames, masks) -> SweepMatch:  # noqa: ANN001
         """The whole sweep against CT planes at each frame's x plus every candidate offset."""
-        frame = frames[0]
-        step = float(xs[1] - xs[0])
-        K = int(round(p.max_offset_mm / step))
-        z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
-        plane_x = xs[0] + (np.arange(len(xs) + 2 * K) - K) * step
-        planes = np.stack([
-            ct_plane_mask(label, invert(T) @ probe_down_pose(np.array([x, p_branch[1], z])), frame.image.shape, frame.spacing_mm, fan=frame.fan)
-            for x in plane_x
-        ])
-        shift = 10**6 if p.max_shift_mm is None else int(round(p.max_shift_mm / frame.spacing_mm[1]))
-        return sweep_offset(np.stack(masks), planes, step, max_shift_px=(shift, shift))
+        planes = sweep_ct_planes(p, label, T, xs, p_branch, frames)
+        return match_sweep(p, np.stack(masks), planes, float(xs[1] - xs[0]), frames[0].spacing_mm)
+
+
+def sweep_ct_planes(p: SliceMatchParams, label, T: np.ndarray, xs: np.ndarray, p_branch: np.ndarray, frames: list) -> np.ndarray:  # noqa: ANN001
+    """The HV label on the planes the probe would image under ``T`` at the sweep's x, extended
+    ``max_offset_mm`` either side: (len(xs) + 2K, rows, cols), the frames' grid and fan."""
+    frame = frames[0]
+    step = float(xs[1] - xs[0])
+    K = int(round(p.max_offset_mm / step))
+    z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
+    plane_x = xs[0] + (np.arange(len(xs) + 2 * K) - K) * step
+    return np.stack([
+        ct_plane_mask(label, invert(T) @ probe_down_pose(np.array([x, p_branch[1], z])), frame.image.shape, frame.spacing_mm, fan=frame.fan)
+        for x in plane_x
+    ])
+
+
+def match_sweep(p: SliceMatchParams, masks: np.ndarray, planes: np.ndarray, step_mm: float, spacing_mm: tuple[float, float]) -> SweepMatch:
+    """The sweep's masks against its CT planes, the in-plane shift bounded by ``max_shift_mm``."""
+    shift = 10**6 if p.max_shift_mm is None else int(round(p.max_shift_mm / spacing_mm[1]))
+    return sweep_offset(masks, planes, step_mm, max_shift_px=(shift, shift))
