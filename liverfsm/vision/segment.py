@@ -275,7 +275,7 @@ class ClassicalSegmenter:
             if hull_area > 0 and area / hull_area < p.min_solidity:
                 continue
             keep[i] = True
-        mask = keep[labels]
+        mask = keep[np.asarray(labels, dtype=np.intp)]
         return largest_component(mask) if self.largest_only else mask
 
     def segment(self, images: np.ndarray) -> np.ndarray:
