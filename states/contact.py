@@ -6,12 +6,21 @@ point to contact, deprojected from the depth aligned to colour. The probe hovers
 descends until contact, then presses to the target force using a force averaged over time,
 with the sensor zeroed off the body before contact. The body pixels' depths are kept as the
 body's surface map (``body_surface``) that every later move between points clears.
+
+``descent: mapped`` (the default) comes down as every later move between points does
+(:class:`~liverfsm.states.motion.BodyMoves`): a guarded move at the air speed to
+``approach_mm`` above the surface the camera just mapped, slowly from there, no contact within
+``search_below_mm`` under the map being no contact. ``descent: hover`` is the paper's step 3
+taken literally: the whole way from ``hover_mm`` at ``press.descend_speed_mm_s`` (12 of the
+mission's first 27 s on bench for a 60 mm hover).
 """
 
 from __future__ import annotations
 
 import cv2
 import numpy as np
+from typing import Literal
+
 from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
@@ -20,7 +29,7 @@ from liverfsm.drivers.safety import MAX_FREE_SPEED_MM_S
 from liverfsm.geometry import apply, probe_down_pose
 from liverfsm.plugin import State, StateParams
 from liverfsm.states.body_surface import DEFAULT_CELL_MM, camera_surface
-from liverfsm.states.motion import ContactLost, PressParams, probe_position, touch_down
+from liverfsm.states.motion import BodyMoves, ContactLost, MotionParams, PressParams, probe_position, touch_down
 from liverfsm.states.recording import liver_recording
 
 HSV = tuple[int, int, int]
@@ -39,6 +48,13 @@ class ContactParams(StateParams):
     hover_mm: float = Field(60.0, gt=0, le=500, description="hover height above the contact point before descending")
     surface_cell_mm: float = Field(DEFAULT_CELL_MM, gt=0.5, le=50, description="cell of the body surface map the moves between points clear")
     press: PressParams = Field(default_factory=PressParams, description="descend until contact, then press to the force")
+    descent: Literal["mapped", "hover"] = Field(
+        "mapped",
+        description="mapped: from the hover fast to approach_mm above the camera's surface, slowly from there (as every move between "
+        "points); hover: slowly the whole way from the hover, at most press.max_descend_mm (the paper's step 3)",
+    )
+    approach_mm: float = Field(8.0, gt=0, le=50, description="mapped descent: slow down this far above the camera's surface")
+    search_below_mm: float = Field(25.0, gt=0, le=150, description="mapped descent: no contact this far under the camera's surface is no contact")
 
 
 class ContactPoint(BaseModel):
@@ -114,7 +130,7 @@ class Contact(State[ContactParams]):
         hover = probe_down_pose(point + np.array([0.0, 0.0, p.hover_mm]))
         robot.move_linear(hover, *fast)
         try:
-            force, steps = touch_down(rig, p.press)
+            force, steps = self._descend(ctx, point)
         except ContactLost as exc:
             ctx.log(str(exc), level="WARN")
             return "no_contact"
@@ -134,3 +150,12 @@ class Contact(State[ContactParams]):
         rec.contact(probe_position(rig), force)
         ctx.log(f"contact at {np.round(probe_position(rig), 1).tolist()} with {force:.2f} N after {steps} steps")
         return "done"
+
+    def _descend(self, ctx: Context, point: np.ndarray) -> tuple[float, int]:
+        """From the hover down onto the body point and pressed to the force: (force, press steps) or ContactLost."""
+        p: ContactParams = self.params
+        rig = ctx.require(Rig)
+        if p.descent == "hover":
+            return touch_down(rig, p.press)
+        motion = MotionParams(press=p.press, approach_mm=p.approach_mm, search_below_mm=p.search_below_mm)
+        return BodyMoves(ctx, motion).land(float(point[0]), float(point[1]))

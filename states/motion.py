@@ -170,10 +170,14 @@ class BodyMoves:
                     goal_pose = probe_down_pose(np.array([x_mm, y_mm, start[2] + rise]))
                     robot.move_linear(goal_pose, m.speed_mm_s, m.accel_mm_s2, hold_force=m.force if m.hold_force else None)
                 return
+        self.land(x_mm, y_mm)
+
+    def land(self, x_mm: float, y_mm: float) -> tuple[float, int]:
+        """Lift, travel and come down onto (x, y) by the map (the lifted move of :meth:`to`); the pressed (force, steps)."""
         if self.surface is None:
             raise ContactLost("no body surface to clear (Contact maps it with the camera): refusing to move in the air")
         with self.log.measure(self.state, "lift") as stats:
-            self._lift_travel_press(start, goal, stats)
+            return self._lift_travel_press(probe_position(self.rig), np.array([x_mm, y_mm], dtype=float), stats)
 
     def _where_mapped(self, here: np.ndarray) -> bool:
         """The probe in contact is not ``search_below_mm`` under the mapped surface at its position.
@@ -197,7 +201,7 @@ class BodyMoves:
         z = max(self.surface.top_mm() + self.motion.clearance_mm, float(here[2]))
         self.rig.robot.move_linear(probe_down_pose(np.array([here[0], here[1], z])), self.motion.air_speed_mm_s, self.motion.accel_mm_s2)
 
-    def _lift_travel_press(self, start: np.ndarray, goal: np.ndarray, stats: "TransferStats") -> None:
+    def _lift_travel_press(self, start: np.ndarray, goal: np.ndarray, stats: "TransferStats") -> tuple[float, int]:
         m, p, surface = self.motion, self.motion.press, self.surface
         assert surface is not None
         robot = self.rig.robot
@@ -225,7 +229,7 @@ class BodyMoves:
             raise ContactLost(f"touched the body {m.max_rises + 1} times in the air on the way to {np.round(goal, 1).tolist()}")
         robot.move_linear(probe_down_pose(np.array([goal[0], goal[1], z_air])), *air)
         self._descend(goal, z_air, stats)
-        pressed(self.rig, p)
+        return pressed(self.rig, p)
 
     def _descend(self, goal: np.ndarray, z_air: float, stats: "TransferStats") -> None:
         """From the travel height over ``goal`` down to contact: fast to ``approach_mm`` above the mapped surface, slowly from there.

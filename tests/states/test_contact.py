@@ -105,10 +105,31 @@ def test_a_body_too_small_to_count_is_no_body() -> None:
     assert int(body_mask(stub.camera.frames[0].rgb, (0, 80, 30), (25, 255, 255)).sum()) == pytest.approx(538, rel=0.05)
 
 
-def test_a_body_the_camera_sees_but_the_probe_never_touches_is_no_contact() -> None:
-    """The camera sees the slab, the arm descends onto nothing: the full 120 mm descent, no contact."""
-    outcome, ctx, stub = contact_on(None, camera_bodies=[SLAB])
+@pytest.mark.parametrize("descent, stop_z_mm", [("mapped", 100.0 - 25.0), ("hover", 160.0 - 120.0)])
+def test_a_body_the_camera_sees_but_the_probe_never_touches_is_no_contact(descent: str, stop_z_mm: float) -> None:
+    """The camera sees the slab, the arm descends onto nothing: no contact, the probe stopped in the air.
+
+    mapped: search_below_mm (25) under the camera's surface (z 100); hover: from 60 mm above
+    the top (z 160) the whole press.max_descend_mm (120).
+    """
+    outcome, ctx, stub = contact_on(None, camera_bodies=[SLAB], descent=descent)
     assert outcome == "no_contact"
     assert "contact" not in ctx and ctx.get("body_surface").source == "camera"
-    # hover 60 mm above the top (z 160), then 120 mm down: stopped at z 40, above the table
-    assert stub.rig.robot.tcp_pose()[2, 3] == pytest.approx(160.0 - 120.0, abs=1e-3)  # depth is float32
+    assert stub.rig.robot.tcp_pose()[2, 3] == pytest.approx(stop_z_mm, abs=1e-3)  # depth is float32
+
+
+def test_the_mapped_descent_lands_where_the_hover_descent_does_8_s_sooner() -> None:
+    """Both end 4 mm into the top at 20 N straight below the body point; the mapped one comes
+    down the first 52 of the 60 mm at the air speed (30 mm/s) instead of 5 mm/s."""
+    ends = {}
+    for descent in ("mapped", "hover"):
+        outcome, ctx, stub = contact_on(SLAB, descent=descent)
+        assert outcome == "done"
+        c: ContactPoint = ctx.get("contact")
+        ends[descent] = (np.array(c.p0_mm), c.force_n, stub.rig.robot.clock.now())
+    (p_map, f_map, t_map), (p_hov, f_hov, t_hov) = ends["mapped"], ends["hover"]
+    np.testing.assert_allclose(p_map, p_hov, atol=0.05)
+    assert f_map == pytest.approx(20.0, abs=0.5) and f_hov == pytest.approx(20.0, abs=0.5)
+    # hover: 56 mm at 5 mm/s (11.2 s) to the touch; mapped: 52 mm at 30 mm/s and 4 mm at 5 mm/s
+    # (2.5 s with the accelerations and the settle before the slow part); measured 8.4 s saved of 29.1
+    assert 7.5 < t_hov - t_map < 9.5
