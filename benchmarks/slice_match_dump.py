@@ -25,9 +25,8 @@ import numpy as np
 from liverfsm.context import Context
 from liverfsm.drivers.base import Rig
 from liverfsm.geometry import apply
-from liverfsm.states.motion import BodyMoves, settled_frame
+from liverfsm.states.motion import BodyMoves
 from liverfsm.states.slice_match import SliceMatch, sweep_ct_planes
-from liverfsm.vision.segment import segment_frame
 
 
 class SliceMatchDump(SliceMatch):
@@ -35,23 +34,24 @@ class SliceMatchDump(SliceMatch):
 
     def run(self, ctx: Context) -> str:
         self._sweeps: list[tuple[list[float], list[Any], list[np.ndarray], list[np.ndarray]]] = []
+        self._truth: dict[float, np.ndarray] = {}
         outcome = super().run(ctx)
         if self.params.n_waypoints > 1:
             self._save(ctx)
         return outcome
 
     def _shoot(self, ctx: Context, moves: BodyMoves, segmenter: Any, xs: list[float], y_mm: float) -> tuple[list, list]:
+        frames, masks = super()._shoot(ctx, moves, segmenter, xs, y_mm)
+        self._sweeps.append((list(xs), frames, masks, [self._truth[round(x, 3)] for x in xs]))
+        return frames, masks
+
+    def _shoot_one(self, ctx: Context, moves: BodyMoves, segmenter: Any, x_mm: float, y_mm: float) -> tuple[Any, Any]:
         rig = ctx.require(Rig)
         if rig.truth is None:
             raise RuntimeError("slice_match_dump needs the twin's truth (the sim backend)")
-        frames, masks, truth = [], [], []
-        for x in xs:
-            moves.to(x, y_mm)
-            frames.append(settled_frame(rig, self.params.motion))
-            masks.append(segment_frame(segmenter, frames[-1]))
-            truth.append(rig.truth.hv_masks(25.0)[0])
-        self._sweeps.append((list(xs), frames, masks, truth))
-        return frames, masks
+        shot = super()._shoot_one(ctx, moves, segmenter, x_mm, y_mm)
+        self._truth[round(x_mm, 3)] = rig.truth.hv_masks(25.0)[0]
+        return shot
 
     def _save(self, ctx: Context) -> None:
         rig = ctx.require(Rig)

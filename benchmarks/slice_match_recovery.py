@@ -8,7 +8,8 @@ with the masks the U-Net made and with the twin's true masks (a perfect segmente
 the share of sweeps whose resulting estimate lies within 1.0 and 1.5 mm of the truth, for
 keeping g_hat (no slice matching), the sweep's best offset taken always, the gate without the peak test (min_peak_drop 0) and the
 shipped gate. A slice matcher worth its sweep lifts the d != 0 columns towards the d = 0 one
-without lowering d = 0.
+without lowering d = 0. ``--every 2`` reads sweeps saved at 1 mm steps as if shot every 2 mm
+(the same frames, half of them; the CT planes stay 1 mm apart), to compare the two on the same sweeps.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ SEARCH_K = 7  # offsets searched in the shifted sweeps: the saved planes reach 1
 ERRORS_MM = (-3, -2, 0, 2, 3)
 
 
-def _sweeps(folders: list[str], masks: str) -> list[tuple[int, float, SweepMatch]]:
+def _sweeps(folders: list[str], masks: str, every: int) -> list[tuple[int, float, SweepMatch]]:
     rows = []
     params = SliceMatchParams()
     for folder in folders:
@@ -39,17 +40,21 @@ def _sweeps(folders: list[str], masks: str) -> list[tuple[int, float, SweepMatch
                     if not np.isfinite(true):
                         continue
                     frames = saved[f"s{i}_{masks}"]
-                    K = (len(planes) - len(xs)) // 2
+                    span = params.frame_stride(float(xs[1] - xs[0])) * (len(xs) - 1) + 1  # planes the sweep spans
+                    K = (len(planes) - span) // 2
+                    frames, step = frames[::every], float(xs[every] - xs[0])  # as if shot every `every` waypoints
+                    span = params.frame_stride(step) * (len(frames) - 1) + 1
+                    rows_mm, cols_mm = (float(v) for v in saved[f"s{i}_spacing_mm"])
                     for d in ERRORS_MM:
-                        sub = planes[K + d - SEARCH_K : K + d + SEARCH_K + len(xs)]
-                        rows_mm, cols_mm = (float(v) for v in saved[f"s{i}_spacing_mm"])
-                        rows.append((d, true - d, match_sweep(params, frames, sub, float(xs[1] - xs[0]), (rows_mm, cols_mm))))
+                        sub = planes[K + d - SEARCH_K : K + d + SEARCH_K + span]
+                        rows.append((d, true - d, match_sweep(params, frames, sub, step, (rows_mm, cols_mm))))
     return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("folders", nargs="+")
+    ap.add_argument("--every", type=int, default=1, help="use every N-th waypoint of the saved sweeps (2: a 1 mm sweep as a 2 mm one)")
     args = ap.parse_args()
     p = SliceMatchParams()
     rules: dict[str, Callable[[SweepMatch], float]] = {
@@ -59,7 +64,7 @@ def main() -> None:
         "shipped gate": lambda m: m.best_offset_mm if accept_offset(m, p.min_gain, p.min_gain_per_mm, p.min_peak_drop, p.peak_side_mm) else 0.0,
     }
     for masks in ("us", "truth"):
-        rows = _sweeps(args.folders, masks)
+        rows = _sweeps(args.folders, masks, args.every)
         n = sum(1 for d, _, _ in rows if d == 0)
         print(f"\n{'U-Net masks' if masks == 'us' else 'true masks'}: {n} sweeps; within 1.0 / 1.5 mm of the truth, per added error d")
         print("| rule | " + " | ".join(f"d = {d:+d} mm" for d in ERRORS_MM) + " |")

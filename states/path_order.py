@@ -64,7 +64,8 @@ def sweep_order(centres_x_mm: np.ndarray) -> list[int]:
     (:func:`visit_order`) is blind to the direction, and among its near-equal tours one that
     steps down the line pays S more per step and, past ``max_slide_mm``, a lift (seed 6100: a
     1e-13 mm change of the registration swapped the tours, +9 s of SliceMatch's 81 s). Equal
-    centres keep the given order.
+    centres keep the given order. Up the line, overlapping sweeps (whose waypoints lie on one
+    grid and are shot once) each add only the waypoints above the last one's.
     """
     return [int(i) for i in np.argsort(np.asarray(centres_x_mm, dtype=float).reshape(-1), kind="stable")]
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, model_validator
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import Rig
@@ -66,12 +66,36 @@ class SliceMatchParams(StateParams):
         "one wrong sweep then moved half of a 100-target grid, default 98 -> 90 % at +-1 mm on bench seed 1; docs/evaluation-notes.md)",
     )
     search_mm: float = Field(20.0, ge=0, le=80, description="S: length of the sweep centred at g_hat_x")
-    n_waypoints: int = Field(21, ge=1, le=201, description="n: waypoints over S (21 over 20 mm: 1 mm steps, as the authors)")
+    n_waypoints: int = Field(
+        11, ge=1, le=201,
+        description="n: waypoints over S (the authors: 21 over 20 mm, 1 mm steps; sweep mode shoots every offset_step_mm-multiple, "
+        "11 over 20 mm: 2 mm steps, half the stops, the offsets still 1 mm apart)",
+    )
+    offset_step_mm: float = Field(
+        1.0, gt=0, le=10,
+        description="sweep mode: spacing of the CT planes and of the candidate offsets; the waypoints' spacing S / (n - 1) must be a whole multiple of it",
+    )
     reference: Literal["plane", "axial"] = Field("plane", description="plane: HV label on the probe's plane; axial: the paper's CT slice")
     score: Literal["omia", "normalised"] = Field("normalised", description="omia: the paper's raw area; normalised: OMIA / sqrt(|Y| |Y~|)")
     max_shift_mm: float | None = Field(8.0, gt=0, description="largest in-plane shift the score may use (None: any, as the paper)")
     segmenter: Literal["unet", "classical"] = Field("unet")
     motion: MotionParams = Field(default_factory=MotionParams)
+
+
+    @model_validator(mode="after")
+    def _waypoints_on_the_plane_grid(self) -> "SliceMatchParams":
+        if self.mode == "sweep" and self.n_waypoints > 1:
+            stride = self.search_mm / (self.n_waypoints - 1) / self.offset_step_mm
+            if stride < 1 - 1e-6 or abs(stride - round(stride)) > 1e-6:
+                raise ValueError(
+                    f"the waypoints' spacing search_mm / (n_waypoints - 1) = {self.search_mm / (self.n_waypoints - 1):g} mm "
+                    f"must be a whole multiple of offset_step_mm ({self.offset_step_mm:g} mm)"
+                )
+        return self
+
+    def frame_stride(self, frame_step_mm: float) -> int:
+        """How many CT planes (offset_step_mm apart) lie between two waypoints ``frame_step_mm`` apart."""
+        return max(1, int(round(frame_step_mm / self.offset_step_mm)))
 
 
 class OffsetEvidence(BaseModel):
@@ -151,6 +175,7 @@ class SliceMatch(State[SliceMatchParams]):
         extent = label_extent_mm(label, IVC_LABEL)
         ivc_s = None if extent is None else (float(extent[0][2]), float(extent[1][2]))  # CT z = superior
         sweeps: dict[tuple[float, ...], tuple[list, list]] = {}  # targets at the same x share one sweep
+        self._shot: dict[float, tuple[Any, Any]] = {}  # x -> (frame, mask): overlapping sweeps shoot a waypoint once
         judged: dict[tuple[float, ...], tuple[SweepMatch, OffsetEvidence, bool]] = {}  # per sweep: match, evidence, kept
         moves = BodyMoves(ctx, p.motion)
         targets = np.asarray(ctx.get("targets"), dtype=float).reshape(-1, 3)
@@ -193,8 +218,21 @@ class SliceMatch(State[SliceMatchParams]):
     @staticmethod
     def _waypoints(p: SliceMatchParams, g_hat: np.ndarray, swept: list[tuple[float, ...]]) -> tuple[list[float], tuple[float, ...]]:
         """Algorithm lines 2-4: the x of each waypoint around g'_x, and the key of their sweep
-        (an earlier sweep near enough stands for it)."""
-        xs = [g_hat[0]] if p.n_waypoints == 1 else list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
+        (an earlier sweep near enough stands for it).
+
+        Sweep mode puts every sweep's waypoints on one grid along the line (multiples of their
+        spacing in the base frame): the sweep starts at the grid point nearest g_hat_x - S/2,
+        within half a spacing of the paper's, and sweeps that overlap share their waypoints,
+        which :meth:`_shoot` shoots once (the default 6 targets: 22-26 stops instead of 66).
+        """
+        if p.n_waypoints == 1:
+            xs = [float(g_hat[0])]
+        elif p.mode == "sweep":
+            step = p.search_mm / (p.n_waypoints - 1)
+            k0 = int(np.round((g_hat[0] - p.search_mm / 2) / step))
+            xs = [float((k0 + k) * step) for k in range(p.n_waypoints)]
+        else:
+            xs = list(np.linspace(g_hat[0] - p.search_mm / 2, g_hat[0] + p.search_mm / 2, p.n_waypoints))
         if p.mode == "single" and not any(abs(x - g_hat[0]) < 1e-6 for x in xs):
             xs.append(g_hat[0])  # Algorithm line 4: g' itself is always scored
         xs.sort()
@@ -209,17 +247,26 @@ class SliceMatch(State[SliceMatchParams]):
         return xs, key
 
     def _shoot(self, ctx: Context, moves: BodyMoves, segmenter: Any, xs: list[float], y_mm: float) -> tuple[list, list]:
-        """Stop and shoot at each waypoint: the frames and their full-vessel masks."""
+        """Stop and shoot at each waypoint not shot before (in increasing x): the frames and their full-vessel masks.
+
+        Every sweep runs on the line y = p_branch y at the held force, so a waypoint an earlier
+        sweep stopped at is the same pose: its frame stands.
+        """
+        for x in xs:
+            if round(x, 3) not in self._shot:
+                self._shot[round(x, 3)] = self._shoot_one(ctx, moves, segmenter, x, y_mm)
+        frames, masks = zip(*(self._shot[round(x, 3)] for x in xs))
+        return list(frames), list(masks)
+
+    def _shoot_one(self, ctx: Context, moves: BodyMoves, segmenter: Any, x_mm: float, y_mm: float) -> tuple[Any, Any]:
+        """Algorithm lines 5-7 at one waypoint: move, stop, shoot, segment."""
         p: SliceMatchParams = self.params
         rig = ctx.require(Rig)
-        rec = liver_recording(ctx)
-        frames, masks = [], []
-        for x in xs:
-            moves.to(x, y_mm)
-            frames.append(settled_frame(rig, p.motion))
-            masks.append(segment_frame(segmenter, frames[-1]))
-            rec.us_frame(frames[-1], masks[-1])
-        return frames, masks
+        moves.to(x_mm, y_mm)
+        frame = settled_frame(rig, p.motion)
+        mask = segment_frame(segmenter, frame)
+        liver_recording(ctx).us_frame(frame, mask)
+        return frame, mask
 
     @staticmethod
     def _single(p: SliceMatchParams, label, T, g, g_hat, p_branch, frames, masks) -> list[float]:  # noqa: ANN001
@@ -264,20 +311,23 @@ class SliceMatch(State[SliceMatchParams]):
 
 
 def sweep_ct_planes(p: SliceMatchParams, label, T: np.ndarray, xs: np.ndarray, p_branch: np.ndarray, frames: list) -> np.ndarray:  # noqa: ANN001
-    """The HV label on the planes the probe would image under ``T`` at the sweep's x, extended
-    ``max_offset_mm`` either side: (len(xs) + 2K, rows, cols), the frames' grid and fan."""
+    """The HV label on the planes the probe would image under ``T`` every ``offset_step_mm`` over
+    the sweep's x, extended ``max_offset_mm`` either side: (s(len(xs) - 1) + 1 + 2K, rows, cols)
+    for s = :meth:`SliceMatchParams.frame_stride`, the frames' grid and fan."""
     frame = frames[0]
-    step = float(xs[1] - xs[0])
+    step = p.offset_step_mm
+    stride = p.frame_stride(float(xs[1] - xs[0]))
     K = int(round(p.max_offset_mm / step))
     z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
-    plane_x = xs[0] + (np.arange(len(xs) + 2 * K) - K) * step
+    plane_x = xs[0] + (np.arange(stride * (len(xs) - 1) + 1 + 2 * K) - K) * step
     return np.stack([
         ct_plane_mask(label, invert(T) @ probe_down_pose(np.array([x, p_branch[1], z])), frame.image.shape, frame.spacing_mm, fan=frame.fan)
         for x in plane_x
     ])
 
 
-def match_sweep(p: SliceMatchParams, masks: np.ndarray, planes: np.ndarray, step_mm: float, spacing_mm: tuple[float, float]) -> SweepMatch:
-    """The sweep's masks against its CT planes, the in-plane shift bounded by ``max_shift_mm``."""
+def match_sweep(p: SliceMatchParams, masks: np.ndarray, planes: np.ndarray, frame_step_mm: float, spacing_mm: tuple[float, float]) -> SweepMatch:
+    """The sweep's masks (waypoints ``frame_step_mm`` apart) against its CT planes (``offset_step_mm``
+    apart, :func:`sweep_ct_planes`), the in-plane shift bounded by ``max_shift_mm``."""
     shift = 10**6 if p.max_shift_mm is None else int(round(p.max_shift_mm / spacing_mm[1]))
-    return sweep_offset(masks, planes, step_mm, max_shift_px=(shift, shift))
+    return sweep_offset(masks, planes, p.offset_step_mm, max_shift_px=(shift, shift), frame_stride=p.frame_stride(frame_step_mm))

@@ -44,6 +44,7 @@ METHODS: dict[str, Method] = {
             registration="paper",
             slice_match=[
                 "states.SliceMatch.params.mode=single",
+                "states.SliceMatch.params.n_waypoints=21",
                 "states.SliceMatch.params.reference=axial",
                 "states.SliceMatch.params.score=omia",
                 "states.SliceMatch.params.max_shift_mm=null",

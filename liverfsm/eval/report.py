@@ -248,7 +248,8 @@ def _how_trials_run() -> list[str]:
         f"`{' '.join(DETERMINISTIC)}` (Register's wall time would advance the sim's clock and, through the force sensor's "
         "drift, change the frames after it with the machine's load; mission time counts motion and frames only).",
         "- `paper`: Register `method=paper, min_quality=0` (the authors had no quality gate); SliceMatch `mode=single, "
-        "reference=axial, score=omia, max_shift_mm=null`. `no_slice_match` and `surface`: SliceMatch with one waypoint "
+        "n_waypoints=21, reference=axial, score=omia, max_shift_mm=null` (21 waypoints over 20 mm, as the authors; the "
+        "mission's sweep mode shoots 11, 2 mm apart). `no_slice_match` and `surface`: SliceMatch with one waypoint "
         "at g_hat (r = g_hat). `surface`: `states.Register.plugin=surface_register`.",
         "- Image runs with `eps_mm=0` (one frame per target at r_x); every eps is derived from that frame's true plane distance.",
         "",

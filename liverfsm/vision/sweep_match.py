@@ -32,22 +32,28 @@ def sweep_offset(
     step_mm: float,
     max_shift_px: tuple[int, int] = (8, 16),
     pool_px: int = 1,
+    frame_stride: int = 1,
 ) -> SweepMatch:
-    """Best x offset of a sweep against CT planes on the same x grid, extended either side.
+    """Best x offset of a sweep against CT planes on a grid of ``step_mm``, extended either side.
 
-    ``us_masks`` is (n, rows, cols): frame i at x_0 + i*step. ``ct_planes`` is (n + 2K, rows,
-    cols): plane j at x_0 + (j - K)*step, the HV label on the plane the probe would image there
-    under the current registration. Offset k*step (k = -K..K) pairs frame i with plane i + K + k;
-    its score is the best shared in-plane shift's overlap over sqrt(|US| |CT|) summed over the
-    sweep (1 for a perfect match). ``max_shift_px`` bounds the shift (rows, cols).
+    ``us_masks`` is (n, rows, cols): frame i at x_0 + i*s*step, s = ``frame_stride`` (a sweep
+    shot every s planes: the offsets keep the planes' resolution with s times fewer waypoints).
+    ``ct_planes`` is (s(n - 1) + 1 + 2K, rows, cols): plane j at x_0 + (j - K)*step, the HV
+    label on the plane the probe would image there under the current registration. Offset
+    k*step (k = -K..K) pairs frame i with plane s*i + K + k; its score is the best shared
+    in-plane shift's overlap over sqrt(|US| |CT|) summed over the sweep (1 for a perfect
+    match). ``max_shift_px`` bounds the shift (rows, cols).
     """
     us = np.asarray(us_masks) != 0
     ct = np.asarray(ct_planes) != 0
     n, rows, cols = us.shape
     m = ct.shape[0]
-    if ct.shape[1:] != (rows, cols) or m < n or (m - n) % 2:
-        raise ValueError(f"ct_planes must be (n + 2K, {rows}, {cols}) for n = {n}, got {ct.shape}")
-    K = (m - n) // 2
+    if frame_stride < 1:
+        raise ValueError(f"frame_stride must be >= 1, got {frame_stride}")
+    span = frame_stride * (n - 1) + 1
+    if ct.shape[1:] != (rows, cols) or m < span or (m - span) % 2:
+        raise ValueError(f"ct_planes must be ({frame_stride}(n - 1) + 1 + 2K, {rows}, {cols}) for n = {n}, got {ct.shape}")
+    K = (m - span) // 2
     fft_shape = (scipy.fft.next_fast_len(2 * rows - 1, real=True), scipy.fft.next_fast_len(2 * cols - 1, real=True))
     us_spec = scipy.fft.rfft2(us[:, ::-1, ::-1].astype(np.float32), s=fft_shape, axes=(1, 2), workers=1)
     ct_spec = scipy.fft.rfft2(ct.astype(np.float32), s=fft_shape, axes=(1, 2), workers=1)
@@ -59,9 +65,10 @@ def sweep_offset(
     window = (slice(max(0, r0 - sr), r0 + sr + 1), slice(max(0, c0 - sc), c0 + sc + 1))
     scores, shifts = [], []
     for k in range(2 * K + 1):
-        total = (us_spec * ct_spec[k : k + n]).sum(axis=0)
+        paired = slice(k, k + span, frame_stride)
+        total = (us_spec * ct_spec[paired]).sum(axis=0)
         corr = scipy.fft.irfft2(total, s=fft_shape, workers=1)[window]
-        denom = np.sqrt(n_us.sum() * n_ct[k : k + n].sum())
+        denom = np.sqrt(n_us.sum() * n_ct[paired].sum())
         if denom == 0:
             scores.append(0.0)
             shifts.append((0, 0))

@@ -36,6 +36,22 @@ def test_a_known_offset_and_in_plane_shift_are_recovered(error: int) -> None:
     assert max(match.scores) == pytest.approx(1.0, abs=1e-6)
 
 
+@pytest.mark.parametrize("error", [-3, 1, 2])
+def test_a_sweep_shot_every_other_plane_recovers_the_offset_at_the_planes_resolution(error: int) -> None:
+    """Frames 2 mm apart against planes 1 mm apart: odd offsets too, the score curve as fine as the planes'."""
+    K, n, stride = 6, 6, 2
+    span = stride * (n - 1) + 1
+    ct = vessel_planes(span + 2 * K + 10)
+    start = K + 5
+    us = ct[start + error : start + error + span : stride]
+    match = sweep_offset(us, ct[start - K : start + span + K], step_mm=1.0, max_shift_px=(5, 5), frame_stride=stride)
+    assert match.offsets_mm == [float(k) for k in range(-K, K + 1)]
+    assert match.best_offset_mm == pytest.approx(error, abs=0.5)
+    assert max(match.scores) == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(ValueError, match="ct_planes must be"):
+        sweep_offset(us, ct[start - K : start + n + K], step_mm=1.0, frame_stride=stride)  # planes for a stride of 1
+
+
 def _match(best_offset: float, gain: float) -> SweepMatch:
     offsets = [float(k) for k in range(-10, 11)]
     scores = [0.9 - 0.001 * abs(o - best_offset) for o in offsets]
