@@ -85,6 +85,19 @@ class Durations(BaseModel):
     trials_wall_sum_s: float = 0.0
 
 
+class MissionSummary(BaseModel):
+    """The mission experiment: the mission as it ships, whole, once per trial."""
+
+    runs: int
+    completed: int
+    mission_time_s: Spread = Field(description="simulated seconds, Contact to the end, of the runs that completed")
+    median_s: float | None = None
+    states_s: dict[str, float] = Field(default_factory=dict, description="simulated seconds per state, median over the completed runs")
+    states_wall_s: dict[str, float] = Field(default_factory=dict)
+    targets: int = 0
+    found: int = 0
+
+
 class EvalResults(BaseModel):
     config: dict[str, Any]
     versions: dict[str, str]
@@ -96,6 +109,7 @@ class EvalResults(BaseModel):
     registration: dict[str, RegistrationSummary]
     targets: dict[str, SuccessSummary]
     durations: Durations
+    mission: MissionSummary | None = None
     trials: list[TrialResult]
     planned_trials: int = Field(0, description="trials the configuration asks for (more than len(trials) in a --report-only report)")
     wall_s: float
@@ -239,6 +253,33 @@ def _durations(trials: list[TrialResult], methods: list[str]) -> Durations:
     )
 
 
+def _mission(trials: list[TrialResult]) -> MissionSummary | None:
+    ran = [t for t in trials if t.mission is not None]
+    if not ran:
+        return None
+    done = [t for t in ran if t.mission is not None and t.mission.ok]
+    states: dict[str, list[float]] = {}
+    walls: dict[str, list[float]] = {}
+    for t in done:
+        for run in t.runs:
+            if run.name == "mission":
+                for s in run.states:
+                    if s.duration_s is not None:
+                        states.setdefault(s.name, []).append(s.duration_s)
+                        walls.setdefault(s.name, []).append(s.wall_s or 0.0)
+    times = [t.mission.mission_time_s for t in done if t.mission is not None]
+    return MissionSummary(
+        runs=len(ran),
+        completed=len(done),
+        mission_time_s=spread(list(times)),
+        median_s=float(np.median(finite(list(times)))) if finite(list(times)) else None,
+        states_s={k: float(np.median(v)) for k, v in states.items()},
+        states_wall_s={k: float(np.median(v)) for k, v in walls.items()},
+        targets=sum(t.mission.targets for t in ran if t.mission is not None),
+        found=sum(t.mission.found for t in ran if t.mission is not None),
+    )
+
+
 def aggregate(config: dict[str, Any], trials: list[TrialResult], wall_s: float, planned: int = 0) -> EvalResults:
     methods = list(config.get("methods") or [])
     if not methods and trials:
@@ -260,6 +301,7 @@ def aggregate(config: dict[str, Any], trials: list[TrialResult], wall_s: float, 
         registration={v: _registration(v, [t for t in trials if t.spec.registration or t.spec.targets]) for v in variants},
         targets={m: _success(m, target_trials) for m in methods} if target_trials else {},
         durations=_durations(trials, methods),
+        mission=_mission(trials),
         trials=trials,
         planned_trials=planned or len(trials),
         wall_s=wall_s,

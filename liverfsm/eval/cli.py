@@ -10,7 +10,7 @@ from pathlib import Path
 from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES
 from liverfsm.engine import EXIT_BAD_INPUT
 
-EXPERIMENTS = ("segmentation", "registration", "targets")
+EXPERIMENTS = ("segmentation", "registration", "targets", "mission")
 
 
 def _csv(value: str) -> list[str]:
@@ -56,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--experiments", type=_csv, default=list(EXPERIMENTS),
-        help="comma list of segmentation,registration,targets (the default) and robustness (registration from poor starts)",
+        help="comma list of segmentation,registration,targets,mission (the default: the paper's three and the mission whole, "
+        "with its own targets, per --trials seed) and robustness (registration from poor starts)",
     )
     p.add_argument("--trials", type=int, default=10, help="trials (seeds) of the segmentation and registration experiments (paper: 10)")
     p.add_argument("--target-trials", type=int, default=5, help="trials of the target-imaging experiment (paper: 5)")

@@ -15,6 +15,7 @@ from liverfsm.eval import paper
 from liverfsm.eval.aggregate import EvalResults, Spread
 from liverfsm.eval.methods import METHODS
 from liverfsm.eval.success import HEADLINE_EPS_MM
+from liverfsm.drivers.sim.scores import FOUND_WITHIN_MM
 from liverfsm.eval.trial import DETERMINISTIC, TIMEOUTS
 
 REGISTRATION_LABEL = {"best": "best (default, no_slice_match)", "paper": "paper", "surface": "surface"}
@@ -127,6 +128,29 @@ def _duration_table(results: EvalResults) -> list[str]:
     return out
 
 
+def _mission_table(results: EvalResults) -> list[str]:
+    """The mission experiment: the shipped mission, whole, with the backend's own targets, once per trial."""
+    m = results.mission
+    if m is None:
+        return []
+    out = [
+        "## The mission as it ships (its own targets, Contact to Lift)",
+        "",
+        "| state | simulated s, median over runs (what a patient waits) | wall s, median |",
+        "|---|---|---|",
+    ]
+    out += [f"| {name} | {sec:.1f} | {m.states_wall_s.get(name, float('nan')):.1f} |" for name, sec in m.states_s.items()]
+    t = m.mission_time_s
+    out += [
+        f"| **mission** | **{_f(m.median_s, '{:.1f}')}** ({_f(t.min, '{:.1f}')}-{_f(t.max, '{:.1f}')}) | |",
+        "",
+        f"{m.completed} / {m.runs} runs reached Done; {m.found} / {m.targets} targets imaged with an image plane within "
+        f"{FOUND_WITHIN_MM:g} mm of them (Image's eps as shipped). One run per trial seed, `liverfsm run` with the "
+        "evaluation's overrides below (Register's computation takes no mission time here: on an idle core it adds ~1 s).",
+    ]
+    return out
+
+
 def _calibration_note(results: EvalResults) -> list[str]:
     s = results.targets.get("paper")
     r = results.registration.get("paper")
@@ -224,6 +248,8 @@ def _sections(results: EvalResults) -> list[str]:
         f"Wall time per trial: {_f(results.durations.trial_wall_s.mean, '{:.0f}')} s mean "
         f"({_f(results.durations.trial_wall_s.min, '{:.0f}')}-{_f(results.durations.trial_wall_s.max, '{:.0f}')} s).",
         "",
+        *_mission_table(results),
+        *([""] if results.mission is not None else []),
         "## The `paper` method against the paper",
         "",
         *_calibration_note(results),

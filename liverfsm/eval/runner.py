@@ -50,9 +50,11 @@ class ExecutorOptions(BaseModel):
 
 
 def check_experiments(value: list[str]) -> list[str]:
-    bad = sorted(set(value) - {"segmentation", "registration", "targets", "robustness"})
+    bad = sorted(set(value) - {"segmentation", "registration", "targets", "mission", "robustness"})
     if bad or not value:
-        raise ValueError(f"unknown experiment(s) {', '.join(bad) or '(none given)'}: expected segmentation, registration, targets, robustness")
+        raise ValueError(
+            f"unknown experiment(s) {', '.join(bad) or '(none given)'}: expected segmentation, registration, targets, mission, robustness"
+        )
     return value
 
 
@@ -73,7 +75,7 @@ Methods = Annotated[list[str] | None, AfterValidator(check_methods)]
 class EvalConfig(ExecutorOptions):
     """What ``liverfsm eval`` was asked for."""
 
-    experiments: Experiments = Field(default_factory=lambda: ["segmentation", "registration", "targets"])
+    experiments: Experiments = Field(default_factory=lambda: ["segmentation", "registration", "targets", "mission"])
     trials: int = Field(10, ge=1, le=1000, description="segmentation / registration trials (paper: 10)")
     target_trials: int = Field(5, ge=1, le=1000, description="target-imaging trials, at most `trials` (paper: 5)")
     targets: int = Field(100, ge=1, le=100, description="targets per trial on the 10 x 10 grid (paper: 100)")
@@ -106,11 +108,12 @@ class EvalConfig(ExecutorOptions):
                 registration="registration" in self.experiments,
                 targets=t < n_target,
                 n_targets=self.targets,
+                mission_run="mission" in self.experiments,
                 methods=self.method_names(),
                 overrides=self.overrides,
                 weights=weights,
             )
-            for t in range(self.trials if ({"segmentation", "registration", "robustness"} & set(self.experiments)) else n_target)
+            for t in range(self.trials if ({"segmentation", "registration", "mission", "robustness"} & set(self.experiments)) else n_target)
         ]
         return sorted(specs, key=lambda s: (not s.targets, s.seed))
 

@@ -9,7 +9,9 @@ The mission runs in pieces that share checkpoints (``Engine(resume_from=, resume
    (best, paper, surface), stopped the same way: the registration experiment;
 3. ``tgt_<method>``: resumed at SliceMatch from that variant's checkpoint with the method's
    SliceMatch overrides, then Image (one frame per target, at r_x) and Lift: the
-   target-imaging experiment.
+   target-imaging experiment;
+4. ``mission``: the mission as it ships, whole, with the backend's own handful of targets
+   (Contact to Lift, Image's eps as shipped): the time a patient waits, the mission experiment.
 
 Everything is deterministic from the seed, so a trial gives the same numbers in any process.
 The scores are read back from each run's summary.json as the models that wrote them (the
@@ -35,7 +37,7 @@ from liverfsm.engine import CHECKPOINT_DIR, Engine, RunResult
 from liverfsm.eval.methods import METHODS, REGISTRATIONS, registrations_for
 from liverfsm.eval.segmentation import SegmentationScores, score_segmentation
 from liverfsm.eval.success import EPS_CURVE_MM, success_curve
-from liverfsm.drivers.sim.scores import ScoredRegistration, ScoredTarget
+from liverfsm.drivers.sim.scores import FOUND_WITHIN_MM, ScoredRegistration, ScoredTarget
 from liverfsm.mission import load_mission
 from liverfsm.record import Summary
 from liverfsm.states.transfer_log import TransferSection
@@ -77,6 +79,7 @@ class TrialSpec(BaseModel):
     registration: bool = True
     targets: bool = True
     n_targets: int = 100
+    mission_run: bool = Field(False, description="also run the mission whole with its own targets (the mission experiment)")
     methods: list[str]
     overrides: list[str] = Field(default_factory=list, description="extra --set overrides for every run")
     weights: dict[str, str | None] = Field(
@@ -146,6 +149,15 @@ class TargetScores(BaseModel):
     wall_s: float = 0.0
 
 
+class MissionScores(BaseModel):
+    """The mission as it ships, whole: the time a patient waits and what it imaged."""
+
+    ok: bool = Field(description="the mission reached Done")
+    mission_time_s: float | None = Field(None, description="simulated seconds from Contact to the end")
+    targets: int = 0
+    found: int = Field(0, description=f"targets with an image plane within {FOUND_WITHIN_MM} mm of them, in view")
+
+
 class TrialResult(BaseModel):
     spec: TrialSpec
     segmenter: dict[str, str] = Field(description="model -> unet | classical (no weights shipped)")
@@ -154,6 +166,7 @@ class TrialResult(BaseModel):
     segmentation: list[SegmentationScores] = Field(default_factory=list)
     registration: dict[str, RegistrationScores] = Field(default_factory=dict)
     targets: dict[str, TargetScores] = Field(default_factory=dict)
+    mission: MissionScores | None = Field(None, description="the mission experiment (spec.mission_run)")
     runs: list[RunRecord] = Field(default_factory=list)
     wall_s: float = 0.0
     cpu_s: float | None = Field(None, description="CPU seconds of the trial's process, all threads (wall time depends on the load)")
@@ -222,8 +235,21 @@ def run_trial(spec: TrialSpec, folder: Path) -> TrialResult:
     else:
         out.registration = {v: RegistrationScores(variant=v, ok=False) for v in registrations_for(spec.methods)} if spec.registration or spec.targets else {}
         out.targets = {m: _missed(m, len(grid)) for m in spec.methods} if spec.targets else {}
+    if spec.mission_run:
+        _run_mission(spec, folder, out)
     out.wall_s, out.cpu_s = time.monotonic() - t0, time.process_time() - c0
     return out
+
+
+def _run_mission(spec: TrialSpec, folder: Path, out: TrialResult) -> None:
+    """4. The mission whole, with its own targets: the mission experiment."""
+    result, summary = _engine_run(spec, folder / "mission", [])
+    out.runs.append(_record("mission", result, summary))
+    ok = result.outcome == "success"
+    targets = summary.section_list("targets", ScoredTarget) if ok else []
+    out.mission = MissionScores(
+        ok=ok, mission_time_s=summary.mission_time_s, targets=len(targets), found=sum(1 for t in targets if t.found)
+    )
 
 
 def _run_prefix(spec: TrialSpec, folder: Path, base: list[str], out: TrialResult) -> Path:

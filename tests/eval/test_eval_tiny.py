@@ -26,7 +26,7 @@ SEED = 1
 def tiny(tmp_path_factory: pytest.TempPathFactory) -> tuple[EvalConfig, Path]:
     out = tmp_path_factory.mktemp("eval") / "out"
     config = EvalConfig(
-        experiments=["segmentation", "targets"], trials=1, targets=4, seed=SEED, profile="ideal",
+        experiments=["segmentation", "targets", "mission"], trials=1, targets=4, seed=SEED, profile="ideal",
         methods=["default", "no_slice_match"], workers=1, out=out, plots=True,
     )
     run_evaluation(config)
@@ -40,7 +40,7 @@ def test_results_structure_and_a_known_good_case(tiny: tuple[EvalConfig, Path]) 
     assert set(doc["targets"]) == {"default", "no_slice_match"}
     assert set(doc["registration"]) == {"best"}  # both methods share one registration
     (trial,) = doc["trials"]
-    assert [r["name"] for r in trial["runs"]] == ["prefix", "reg_best", "tgt_default", "tgt_no_slice_match"]
+    assert [r["name"] for r in trial["runs"]] == ["prefix", "reg_best", "tgt_default", "tgt_no_slice_match", "mission"]
     assert all(r["outcome"] == "success" for r in trial["runs"])
     for name, s in doc["targets"].items():
         assert s["eps_mm"] == list(EPS_CURVE_MM)
@@ -63,8 +63,16 @@ def test_results_structure_and_a_known_good_case(tiny: tuple[EvalConfig, Path]) 
     assert set(seg) == {"full", "branch"}
     assert seg["full"]["frames"] == trial["acquired_frames"] >= 32
     assert seg["full"]["dice"]["mean"] > 0.4
+    # the mission experiment: the shipped mission whole with the twin's 6 targets, its time per state
+    mission = doc["mission"]
+    assert mission["runs"] == mission["completed"] == 1 and mission["targets"] == 6
+    assert mission["found"] >= 5  # ideal: the registration alone puts the targets inside Image's +-5 mm
+    assert 60.0 < mission["median_s"] < 250.0
+    assert mission["median_s"] == pytest.approx(sum(mission["states_s"].values()), abs=0.5)  # one run: its states add up
+    assert list(mission["states_s"])[:2] == ["Contact", "HVSearch"] and "Image" in mission["states_s"]
     report = (out / "report.md").read_text()
     assert "measured on a physical phantom" in report and "| no_slice_match |" in report
+    assert "## The mission as it ships" in report and f"| **mission** | **{mission['median_s']:.1f}**" in report
     assert (out / "success_vs_eps.png").stat().st_size > 5000
 
 
