@@ -139,6 +139,7 @@ class VesselProbe:
 
     robot: SimRobot
     vessel: Vessel
+    others: tuple[Vessel, ...] = ()  # more vessels in the same tissue
     shape: tuple[int, int] = (120, 128)  # rows x cols at 0.5 mm: 60 mm deep, 64 mm wide
     spacing_mm: tuple[float, float] = (0.5, 0.5)
     tissue_level: int = 120
@@ -163,7 +164,10 @@ class VesselProbe:
         arm = self.robot.arm
         image = np.zeros(self.shape, np.uint8)
         if arm.contact_force_n() >= self.coupling_n:
-            lumen = self.vessel.distance_mm(self.pixel_points_mm(arm.true_probe_pose())) <= self.vessel.radius_mm
+            points = self.pixel_points_mm(arm.true_probe_pose())
+            lumen = np.zeros(self.shape, bool)
+            for vessel in (self.vessel, *self.others):
+                lumen |= vessel.distance_mm(points) <= vessel.radius_mm
             image[...] = self.tissue_level
             image[lumen] = self.lumen_level
         T = self.robot.tcp_pose()
@@ -192,12 +196,12 @@ def stub_rig(
     body: EllipticSlab | None,
     start_mm: tuple[float, float, float],
     camera_bodies: Sequence[EllipticSlab] | None = None,
-    vessel: Vessel | None = None,
+    vessel: Vessel | Sequence[Vessel] | None = None,
 ) -> StubRig:
     """The twin's arm over ``body`` (None: the bare table) with the probe at ``start_mm``, pointing down.
 
-    The camera shows ``camera_bodies`` (default: the slab); the probe images ``vessel``
-    (default: none in reach). The mission's force watchdog (45 N) watches every tick.
+    The camera shows ``camera_bodies`` (default: the slab); the probe images ``vessel``, one
+    or several (default: none in reach). The mission's force watchdog (45 N) watches every tick.
     """
     arm = SimArm(body if body is not None else BareTable(), QUIET, 0, probe_down_pose(np.array(start_mm, dtype=float)), table_z_mm=TABLE_Z_MM)
     clock, scope = VirtualClock(), CancelScope()
@@ -206,7 +210,8 @@ def stub_rig(
     calibration = Calibration()
     shown = camera_bodies if camera_bodies is not None else [] if body is None else [body]
     camera = EllipseCamera(robot, calibration, shown)
-    probe = VesselProbe(robot, vessel if vessel is not None else Vessel((0.0, 0.0, -1000.0)))
+    vessels = [Vessel((0.0, 0.0, -1000.0))] if vessel is None else [vessel] if isinstance(vessel, Vessel) else list(vessel)
+    probe = VesselProbe(robot, vessels[0], tuple(vessels[1:]))
     rig = Rig(robot=robot, camera=camera, probe=probe, clock=clock, calibration=calibration)
     return StubRig(rig, arm, camera, probe, scope)
 
