@@ -24,7 +24,7 @@ from liverfsm.drivers.sim.annotation import annotated
 from liverfsm.drivers.sim.camera_render import CameraRenderer
 from liverfsm.drivers.sim.faults import FaultSchedule, FaultSpec, parse_fault, twin_faults
 from liverfsm.drivers.sim.options import SimOptions
-from liverfsm.drivers.sim.motion import ZERDINE_DENSITY_G_CM3, PhantomMotion, SlipDetector
+from liverfsm.drivers.sim.motion import ZERDINE_DENSITY_G_CM3, PhantomMotion, Slip, SlipDetector
 from liverfsm.drivers.sim.phantom import Phantom, PhantomSpec, Tissue, make_phantom
 from liverfsm.drivers.sim.profile_names import DEFAULT_PROFILE, PROFILE_NAMES, ProfileName
 from liverfsm.drivers.sim.profiles import SimProfile, sim_profile
@@ -311,7 +311,7 @@ def make_sim_rig(settings: SimSettings, scope: CancelScope, watchdogs: Watchdogs
         settings=settings,
     )
     if faults.robot_faults:
-        robot.fault_hook = _robot_fault_hook(arm, faults)
+        robot.fault_hook = _robot_fault_hook(arm, faults, world.motion)
     return rig
 
 
@@ -351,8 +351,8 @@ def phantom_mass_kg(phantom: Phantom) -> float:
     return volume_cm3 * ZERDINE_DENSITY_G_CM3 / 1000.0
 
 
-def _robot_fault_hook(arm: SimArm, faults: FaultSchedule):  # noqa: ANN202 - a closure
-    """Per-tick injection of the robot's faults (force spike level, protective-stop latch)."""
+def _robot_fault_hook(arm: SimArm, faults: FaultSchedule, motion: PhantomMotion):  # noqa: ANN202 - a closure
+    """Per-tick injection of the robot's faults (force spike level, protective-stop latch) and the phantom's injected slips."""
     state = {"spike": 0.0}
 
     def hook(now: float) -> None:
@@ -363,6 +363,9 @@ def _robot_fault_hook(arm: SimArm, faults: FaultSchedule):  # noqa: ANN202 - a c
             arm.set_external_force(np.array([0.0, 0.0, level]))
         if faults.fire_once("protective_stop", now) is not None:
             arm.trigger_protective_stop("protective stop (injected fault)")
+        slip = faults.fire_once("phantom_slip", now)
+        if slip is not None:
+            motion.record(Slip(float(now), (slip.travel_mm(), 0.0), 0.0))
 
     return hook
 

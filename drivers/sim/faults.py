@@ -11,6 +11,9 @@ Configured in a mission under ``drivers.faults`` or on the command line as ``KIN
 - ``frame_dropout``: the probe delivers black frames (same duration rule).
 - ``protective_stop``: the arm's controller latches a protective stop, once per entry.
 - ``no_body``: the camera sees an empty table.
+- ``phantom_slip``: the phantom slides ``slip_mm`` (default 3) along the base's +x (its
+  inferior-superior axis, the one a missed image plane lies along) on the table, once per
+  entry: a slip between registration and imaging that no push of the probe caused.
 
 The fake UR controller (drivers/sim/fake_ur.py, ``liverfsm sim-ur``) takes the same model for
 its wire-level faults, ``at_s`` after it starts (or at once, from its control port): ``drop``
@@ -19,7 +22,7 @@ its wire-level faults, ``at_s`` after it starts (or at once, from its control po
 optionally armed until a servoL stream or a stop command (``during``).
 :meth:`FaultSpec.twin_problem` and :meth:`FaultSpec.controller_problem` say which fields and
 kinds each simulator honours. The mission form's ``magnitude`` (``KIND@STATE=MAGNITUDE``) is
-``force_n`` for a spike and ``duration_s`` for a frame freeze or dropout.
+``force_n`` for a spike, ``duration_s`` for a frame freeze or dropout and ``slip_mm`` for a slip.
 """
 
 from __future__ import annotations
@@ -29,10 +32,11 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-FaultKind = Literal["force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body", "drop", "silence"]
-FAULT_KINDS: tuple[str, ...] = ("force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body")  # the twin's
+FaultKind = Literal["force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body", "phantom_slip", "drop", "silence"]
+FAULT_KINDS: tuple[str, ...] = ("force_spike", "frame_freeze", "frame_dropout", "protective_stop", "no_body", "phantom_slip")  # the twin's
 CONTROLLER_FAULT_KINDS: tuple[str, ...] = ("drop", "silence", "protective_stop", "force_spike")  # the fake UR controller's
 DEFAULT_SPIKE_N = 80.0
+DEFAULT_SLIP_MM = 3.0
 _TIMED = ("frame_freeze", "frame_dropout")
 
 
@@ -49,6 +53,7 @@ class FaultSpec(BaseModel):
         "a drop or silence lasts (None: for good) or a spike (None: 0.05 s)",
     )
     force_n: float | None = Field(None, description=f"force_spike: the force (None: {DEFAULT_SPIKE_N:g} N)")
+    slip_mm: float | None = Field(None, gt=0, le=50, description=f"phantom_slip: travel along base +x (None: {DEFAULT_SLIP_MM:g} mm)")
     during: Literal["servo", "stop"] | None = Field(
         None,
         description="controller: armed at at_s, fires at the first tick of a servoL stream (a force-held move) or on the "
@@ -72,6 +77,8 @@ class FaultSpec(BaseModel):
             data["force_n"] = magnitude
         elif kind in _TIMED:
             data["duration_s"] = magnitude
+        elif kind == "phantom_slip":
+            data["slip_mm"] = magnitude
         else:
             raise ValueError(f"fault {kind} takes no magnitude")
         return data
@@ -79,10 +86,15 @@ class FaultSpec(BaseModel):
     @property
     def magnitude(self) -> float | None:
         """The mission form's magnitude: ``force_n`` of a spike, ``duration_s`` of a frame fault."""
+        if self.kind == "phantom_slip":
+            return self.slip_mm
         return self.force_n if self.kind == "force_spike" else self.duration_s if self.kind in _TIMED else None
 
     def spike_n(self) -> float:
         return self.force_n if self.force_n is not None else DEFAULT_SPIKE_N
+
+    def travel_mm(self) -> float:
+        return self.slip_mm if self.slip_mm is not None else DEFAULT_SLIP_MM
 
     def twin_problem(self) -> str | None:
         """Why the digital twin cannot inject this fault (None: it can)."""
@@ -94,6 +106,8 @@ class FaultSpec(BaseModel):
             return f"fault {self.kind}: takes no duration_s on the twin"
         if self.force_n is not None and self.force_n <= 0:
             return f"fault {self.kind}: force_n must be greater than 0"
+        if self.slip_mm is not None and self.kind != "phantom_slip":
+            return f"fault {self.kind}: takes no slip_mm (phantom_slip does)"
         return None
 
     def controller_problem(self) -> str | None:
@@ -168,7 +182,7 @@ class FaultSchedule:
         self.entered_s = 0.0
         self._entry = 0
         self._fired: set[tuple[int, int]] = set()
-        self.robot_faults = any(f.kind in ("force_spike", "protective_stop") for f in self.faults)
+        self.robot_faults = any(f.kind in ("force_spike", "protective_stop", "phantom_slip") for f in self.faults)
 
     def enter(self, state: str, t_s: float) -> None:
         """The engine entered ``state`` at mission time ``t_s``."""

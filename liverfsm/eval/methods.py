@@ -32,7 +32,7 @@ class Method(BaseModel):
 
     name: str
     registration: str = Field(description="key of REGISTRATIONS")
-    slice_match: list[str] = Field(default_factory=list, description="--set overrides of SliceMatch")
+    slice_match: list[str] = Field(default_factory=list, description="--set overrides of the target-imaging run (SliceMatch, SlipCheck)")
     description: str
 
 
@@ -48,12 +48,16 @@ METHODS: dict[str, Method] = {
                 "states.SliceMatch.params.reference=axial",
                 "states.SliceMatch.params.score=omia",
                 "states.SliceMatch.params.max_shift_mm=null",
+                "states.SlipCheck.params.enabled=false",
             ],
             description="the published method: the authors' registration, the CT axial slice, raw OMIA",
         ),
         Method(name="default", registration="best", description="the project's mission as it ships"),
         Method(name="no_slice_match", registration="best", slice_match=NO_SLICE_MATCH, description="the registration's estimate alone"),
-        Method(name="surface", registration="surface", slice_match=NO_SLICE_MATCH, description="RGB-D body surface to CT skin (ICP), no vessels, no slice match"),
+        Method(
+            name="surface", registration="surface", slice_match=[*NO_SLICE_MATCH, "states.SlipCheck.params.enabled=false"],
+            description="RGB-D body surface to CT skin (ICP), no vessels, no slice match, no slip check",
+        ),
     )
 }
 DEFAULT_METHODS: tuple[str, ...] = ("paper", "default", "no_slice_match", "surface")

@@ -276,7 +276,9 @@ def _how_trials_run() -> list[str]:
         "- `paper`: Register `method=paper, min_quality=0` (the authors had no quality gate); SliceMatch `mode=single, "
         "n_waypoints=21, reference=axial, score=omia, max_shift_mm=null` (21 waypoints over 20 mm, as the authors; the "
         "mission's sweep mode shoots 11, 2 mm apart). `no_slice_match` and `surface`: SliceMatch with one waypoint "
-        "at g_hat (r = g_hat). `surface`: `states.Register.plugin=surface_register`.",
+        "at g_hat (r = g_hat). `surface`: `states.Register.plugin=surface_register`. `paper` and `surface` run without "
+        "SlipCheck (`states.SlipCheck.params.enabled=false`: the confluence's re-check uses the vessels and is not the "
+        "authors'); `default` and `no_slice_match` keep it.",
         "- Image runs with `eps_mm=0` (one frame per target at r_x); every eps is derived from that frame's true plane distance.",
         "",
     ]

@@ -57,7 +57,7 @@ TIMEOUTS = [f"states.{name}.timeout_s={s}" for name, s in (("Register", 3600), (
 # sensor drifts with that clock: the frames after it, and so the numbers, would depend on the
 # machine's load. The evaluation keeps mission time to motion and frames; wall time is reported.
 DETERMINISTIC = ["drivers.count_computation=false"]
-EVAL_VERSION = 13  # bump when a change here alters the numbers: cached trials of another version rerun
+EVAL_VERSION = 14  # bump when a change here alters the numbers: cached trials of another version rerun
 
 
 def stop_after(state: str, continue_at: str) -> list[str]:
