@@ -36,7 +36,7 @@ def test_default_run_succeeds_with_every_target_reported(default_run) -> None:
     proc, summary, events, out = default_run
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert summary["outcome"] == "success" and summary["final_state"] == "Done"
-    assert [s["name"] for s in summary["states"]][:7] == ["Contact", "HVSearch", "Centralize", "Acquire", "Register", "SliceMatch", "Image"]
+    assert [s["name"] for s in summary["states"]][:8] == ["Contact", "HVSearch", "Centralize", "Acquire", "Register", "SliceMatch", "SlipCheck", "Image"]
     targets = summary["targets"]
     assert len(targets) >= 3
     for t in targets:
