@@ -80,6 +80,12 @@ states:
   SliceMatch:
     plugin: slice_match
     timeout_s: 900
+    on: {done: SlipCheck}
+
+  # not in the paper: sweep the confluence again and follow the phantom if it slipped on the table
+  SlipCheck:
+    plugin: slip_check
+    timeout_s: 120
     on: {done: Image}
 
   Image:

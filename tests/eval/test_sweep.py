@@ -42,7 +42,7 @@ def test_a_bad_study_file_gets_every_problem_at_its_line(tmp_path: Path, capsys:
     err = capsys.readouterr().err.splitlines()
     assert err == [
         f"{path}:2: study.name: string should match pattern '^[A-Za-z0-9_.-]+$'",
-        f"{path}:4: experiments: unknown experiment(s) imaging: expected segmentation, registration, targets, robustness",
+        f"{path}:4: experiments: unknown experiment(s) imaging: expected segmentation, registration, targets, mission, robustness",
         f"{path}:5: trials: must be greater than or equal to 1",
         f"{path}:16: colour: unknown key",
     ]

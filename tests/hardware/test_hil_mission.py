@@ -46,7 +46,7 @@ FAST: list[str] = [
     "states.Contact.params.approach_accel_mm_s2=500",
     "states.Contact.params.hover_mm=30",
     f"states.Contact.params.press={_PRESS}",
-    *(f"states.{s}.params.motion={_ON_BODY}" for s in ("HVSearch", "Centralize", "Acquire", "SliceMatch", "Image")),
+    *(f"states.{s}.params.motion={_ON_BODY}" for s in ("HVSearch", "Centralize", "Acquire", "SliceMatch", "SlipCheck", "Image")),
     "states.Acquire.params.n_frames=48",
     "states.Image.params.eps_mm=2",
     "states.Lift.params.speed_mm_s=40",
@@ -141,7 +141,7 @@ def test_the_liver_mission_runs_to_success_on_the_fake_ur5e_with_the_twins_senso
     assert proc.returncode == 0, log
     assert summary["outcome"] == "success" and summary["final_state"] == "Done"
     assert [s["name"] for s in summary["states"]] == [
-        "Contact", "HVSearch", "Centralize", "Acquire", "Register", "SliceMatch", "Image", "Lift",
+        "Contact", "HVSearch", "Centralize", "Acquire", "Register", "SliceMatch", "SlipCheck", "Image", "Lift",
     ]
     assert summary["registration"]["tre_mm"]["median"] < 5.0  # the twin's truth: this run's world is sim-ur's
     assert len(summary["targets"]) == N_TARGETS

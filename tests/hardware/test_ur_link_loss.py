@@ -165,7 +165,7 @@ def test_the_sim_ur_fault_grammar_arms_a_fault_for_a_servo_stream_or_a_stop() ->
     from liverfsm.drivers.sim.fake_ur_cli import parse_fault
 
     assert parse_fault("drop@12.5/servo").model_dump() == {
-        "kind": "drop", "state": None, "at_s": 12.5, "duration_s": None, "force_n": None, "during": "servo"
+        "kind": "drop", "state": None, "at_s": 12.5, "duration_s": None, "force_n": None, "slip_mm": None, "during": "servo"
     }
     assert parse_fault("force_spike@1:0.2").spike_n() == 80.0 and parse_fault("force_spike@1:0.2:60").spike_n() == 60.0
     assert parse_fault("drop@0:1.5/stop").model_dump()["duration_s"] == 1.5

@@ -215,7 +215,7 @@ def test_mission_graph_labels_each_edge_with_its_outcomes() -> None:
     edges = [(e["first"], e["second"]) for e in next(b for b in graph_edges(mission).as_component_batches() if "edges" in str(b.component_descriptor())).as_arrow_array().to_pylist()]
     labelled = {i for i in nodes if "->" in i} - {"Contact->Contact", "Centralize->Centralize", "Register->Register"}
     abort_only = {f"{a}->{b}" for a, b in edges} - labelled
-    assert abort_only == {"HVSearch->SafeRetract", "SliceMatch->SafeRetract", "Image->SafeRetract", "Lift->SafeRetract"}  # their only way there is abort
+    assert abort_only == {"HVSearch->SafeRetract", "SliceMatch->SafeRetract", "SlipCheck->SafeRetract", "Image->SafeRetract", "Lift->SafeRetract"}  # their only way there is abort
     assert labelled <= {f"{a}->{b}" for a, b in edges}
 
 
