@@ -44,6 +44,11 @@ def connect(fake: FakeUR, scope: CancelScope, monitors: list[Monitor], **setting
     # (a Python process) can stall as long, so the client's no-state limit gets the same 0.5 s
     settings.setdefault("controller_watchdog_hz", 2.0)
     settings.setdefault("state_timeout_s", 0.5)
+    # ... and a blocking stop (speedStop) waits on that fake: over its 0.58 s bound (0.5 s plus the
+    # braking) the link counts as lost, and this module's one connection with it, so every test
+    # after one stall failed in its setup (2026-12-15 and 12-25, full suite): 1.5 s here; the
+    # bound itself is tests/hardware/test_ur_link_loss.py's
+    settings.setdefault("command_timeout_s", 1.5)
     robot = UR5eRobot(UR5eSettings(host=fake.host, **settings), scope, Watchdogs(monitors, scope))
     robot.connect()
     return robot
