@@ -259,14 +259,8 @@ class SliceMatch(State[SliceMatchParams]):
         return list(frames), list(masks)
 
     def _shoot_one(self, ctx: Context, moves: BodyMoves, segmenter: Any, x_mm: float, y_mm: float) -> tuple[Any, Any]:
-        """Algorithm lines 5-7 at one waypoint: move, stop, shoot, segment."""
-        p: SliceMatchParams = self.params
-        rig = ctx.require(Rig)
-        moves.to(x_mm, y_mm)
-        frame = settled_frame(rig, p.motion)
-        mask = segment_frame(segmenter, frame)
-        liver_recording(ctx).us_frame(frame, mask)
-        return frame, mask
+        return shoot_waypoint(ctx, moves, segmenter, x_mm, y_mm, self.params.motion)
+
 
     @staticmethod
     def _single(p: SliceMatchParams, label, T, g, g_hat, p_branch, frames, masks) -> list[float]:  # noqa: ANN001
@@ -310,18 +304,37 @@ class SliceMatch(State[SliceMatchParams]):
         return match_sweep(p, np.stack(masks), planes, float(xs[1] - xs[0]), frames[0].spacing_mm)
 
 
+def shoot_waypoint(ctx: Context, moves: BodyMoves, segmenter: Any, x_mm: float, y_mm: float, motion: MotionParams) -> tuple[Any, Any]:
+    """Algorithm lines 5-7 at one waypoint: move, stop, shoot, segment (full vessels), record; (frame, mask)."""
+    moves.to(x_mm, y_mm)
+    frame = settled_frame(ctx.require(Rig), motion)
+    mask = segment_frame(segmenter, frame)
+    liver_recording(ctx).us_frame(frame, mask)
+    return frame, mask
+
+
 def sweep_ct_planes(p: SliceMatchParams, label, T: np.ndarray, xs: np.ndarray, p_branch: np.ndarray, frames: list) -> np.ndarray:  # noqa: ANN001
     """The HV label on the planes the probe would image under ``T`` every ``offset_step_mm`` over
     the sweep's x, extended ``max_offset_mm`` either side: (s(len(xs) - 1) + 1 + 2K, rows, cols)
     for s = :meth:`SliceMatchParams.frame_stride`, the frames' grid and fan."""
+    return sweep_planes(label, T, xs, float(p_branch[1]), frames, p.offset_step_mm, p.max_offset_mm)
+
+
+def sweep_planes(
+    volume, T_base_from_volume: np.ndarray, xs: np.ndarray, y_mm: float, frames: list, step_mm: float, max_offset_mm: float  # noqa: ANN001
+) -> np.ndarray:
+    """A labelled ``volume`` on the planes the probe would image at x every ``step_mm`` from
+    ``max_offset_mm`` before the sweep's first waypoint to as far past its last, on the line
+    y = ``y_mm`` at the frames' mean height: (s(len(xs) - 1) + 1 + 2K, rows, cols) for s waypoint
+    steps per plane step, the frames' grid and fan (what :func:`sweep_offset` pairs them with)."""
     frame = frames[0]
-    step = p.offset_step_mm
-    stride = p.frame_stride(float(xs[1] - xs[0]))
-    K = int(round(p.max_offset_mm / step))
+    stride = max(1, int(round(float(xs[1] - xs[0]) / step_mm)))
+    K = int(round(max_offset_mm / step_mm))
     z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
-    plane_x = xs[0] + (np.arange(stride * (len(xs) - 1) + 1 + 2 * K) - K) * step
+    T_volume_from_base = invert(T_base_from_volume)
+    plane_x = xs[0] + (np.arange(stride * (len(xs) - 1) + 1 + 2 * K) - K) * step_mm
     return np.stack([
-        ct_plane_mask(label, invert(T) @ probe_down_pose(np.array([x, p_branch[1], z])), frame.image.shape, frame.spacing_mm, fan=frame.fan)
+        ct_plane_mask(volume, T_volume_from_base @ probe_down_pose(np.array([x, y_mm, z])), frame.image.shape, frame.spacing_mm, fan=frame.fan)
         for x in plane_x
     ])
 

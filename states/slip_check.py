@@ -26,13 +26,11 @@ from pydantic import BaseModel, Field
 
 from liverfsm.context import Context
 from liverfsm.drivers.base import Rig
-from liverfsm.geometry import T_probe_from_image, make_T, probe_down_pose
+from liverfsm.geometry import T_probe_from_image, make_T
 from liverfsm.plugin import State, StateParams
-from liverfsm.states.motion import BodyMoves, MotionParams, probe_position, settled_frame
-from liverfsm.states.recording import liver_recording
-from liverfsm.states.slice_match import OffsetEvidence, TargetEstimate, accept_offset, offset_evidence
-from liverfsm.vision.segment import make_segmenter, segment_frame
-from liverfsm.vision.slice import ct_plane_mask
+from liverfsm.states.motion import BodyMoves, MotionParams, probe_position
+from liverfsm.states.slice_match import OffsetEvidence, TargetEstimate, accept_offset, offset_evidence, shoot_waypoint, sweep_planes
+from liverfsm.vision.segment import make_segmenter
 from liverfsm.vision.sweep_match import sweep_offset
 
 
@@ -89,10 +87,7 @@ class SlipCheck(State[SlipCheckParams]):
         order = range(len(xs)) if abs(probe_position(rig)[0] - xs[0]) <= abs(probe_position(rig)[0] - xs[-1]) else range(len(xs) - 1, -1, -1)
         shot: dict[int, tuple[Any, np.ndarray]] = {}
         for i in order:
-            moves.to(float(xs[i]), float(p_branch[1]))
-            frame = settled_frame(rig, p.motion)
-            shot[i] = (frame, segment_frame(segmenter, frame))
-            liver_recording(ctx).us_frame(*shot[i])
+            shot[i] = shoot_waypoint(ctx, moves, segmenter, float(xs[i]), float(p_branch[1]), p.motion)
         frames = [shot[i][0] for i in range(len(xs))]
         masks = np.stack([shot[i][1] for i in range(len(xs))])
         report = self._measure(ctx.get("h_us"), xs, float(p_branch[1]), frames, masks)
@@ -115,15 +110,9 @@ class SlipCheck(State[SlipCheckParams]):
         p: SlipCheckParams = self.params
         frame = frames[0]
         step = float(xs[1] - xs[0])
-        z = float(np.mean([f.T_base_from_probe[2, 3] for f in frames]))
         stride = max(1, int(round(step)))  # planes ~1 mm apart, a whole number of them per stop
         plane_step = step / stride
-        K = int(round(p.max_offset_mm / plane_step))
-        plane_x = xs[0] + (np.arange(stride * (len(xs) - 1) + 1 + 2 * K) - K) * plane_step
-        planes = np.stack([
-            ct_plane_mask(h_us, probe_down_pose(np.array([x, y_mm, z])), frame.image.shape, frame.spacing_mm, fan=frame.fan)
-            for x in plane_x
-        ])
+        planes = sweep_planes(h_us, np.eye(4), xs, y_mm, frames, plane_step, p.max_offset_mm)  # H_US is in the base frame
         shift = int(round(p.max_shift_mm / frame.spacing_mm[1]))
         match = sweep_offset(masks, planes, plane_step, max_shift_px=(shift, shift), frame_stride=stride)
         evidence = offset_evidence(match, p.peak_side_mm)

@@ -254,29 +254,26 @@ def _durations(trials: list[TrialResult], methods: list[str]) -> Durations:
 
 
 def _mission(trials: list[TrialResult]) -> MissionSummary | None:
-    ran = [t for t in trials if t.mission is not None]
+    ran = [(t, t.mission) for t in trials if t.mission is not None]
     if not ran:
         return None
-    done = [t for t in ran if t.mission is not None and t.mission.ok]
     states: dict[str, list[float]] = {}
     walls: dict[str, list[float]] = {}
-    for t in done:
-        for run in t.runs:
-            if run.name == "mission":
-                for s in run.states:
-                    if s.duration_s is not None:
-                        states.setdefault(s.name, []).append(s.duration_s)
-                        walls.setdefault(s.name, []).append(s.wall_s or 0.0)
-    times = [t.mission.mission_time_s for t in done if t.mission is not None]
+    for t, m in ran:
+        for s in (s for run in t.runs if run.name == "mission" and m.ok for s in run.states):
+            if s.duration_s is not None:
+                states.setdefault(s.name, []).append(s.duration_s)
+                walls.setdefault(s.name, []).append(s.wall_s or 0.0)
+    times = finite([m.mission_time_s for _, m in ran if m.ok])
     return MissionSummary(
         runs=len(ran),
-        completed=len(done),
+        completed=sum(1 for _, m in ran if m.ok),
         mission_time_s=spread(list(times)),
-        median_s=float(np.median(finite(list(times)))) if finite(list(times)) else None,
+        median_s=float(np.median(times)) if times else None,
         states_s={k: float(np.median(v)) for k, v in states.items()},
         states_wall_s={k: float(np.median(v)) for k, v in walls.items()},
-        targets=sum(t.mission.targets for t in ran if t.mission is not None),
-        found=sum(t.mission.found for t in ran if t.mission is not None),
+        targets=sum(m.targets for _, m in ran),
+        found=sum(m.found for _, m in ran),
     )
 
 
